@@ -46,12 +46,15 @@ def expand_cache(cache, repeats: int):
     """A new DynamicCache whose batch is repeated `repeats` times (row b -> rows b*r .. b*r+r-1).
 
     The input cache is left untouched (verification appends the action tokens to the cache it is given).
+    The rows go to DynamicCache as broadcast views (no copy at all for a batch of 1, a robot's query), and
+    DynamicCache copies them once into its own tensors: one copy of the prefix instead of two.
     """
     from transformers import DynamicCache
 
-    return DynamicCache(
-        tuple((k.repeat_interleave(repeats, 0), v.repeat_interleave(repeats, 0), sw) for k, v, sw in cache)
-    )
+    def rows(x: Tensor) -> Tensor:  # (B, h, P, d) -> (B*r, h, P, d), row b -> rows b*r .. b*r+r-1
+        return x.unsqueeze(1).expand(x.shape[0], repeats, *x.shape[1:]).flatten(0, 1)
+
+    return DynamicCache(tuple((rows(k), rows(v), sw) for k, v, sw in cache))
 
 
 def pad_sequences(seqs: list[list[int]], pad_id: int, *, side: str, device) -> tuple[Tensor, Tensor]:
@@ -131,6 +134,7 @@ class ADVLAModel(nn.Module):
         )
         self.rtc_processor = None
         self._grammar_vocab: list[tuple[int, str]] | None = None
+        self._grammar_ids: dict[torch.device, Tensor] = {}  # grammar_vocab's ids as a tensor, per device
 
     # ---- prefix -------------------------------------------------------------------------------------------
 
@@ -162,30 +166,41 @@ class ADVLAModel(nn.Module):
 
     # ---- action text --------------------------------------------------------------------------------------
 
-    def tokenize_action_text(self, texts: list[str], device) -> tuple[Tensor, Tensor]:
-        """Action texts -> right-padded ids (N, T) and mask (N, T). Too-long texts raise (never truncated)."""
+    def tokenize_action_text(self, texts: list[str], device, *, drop_overlong: bool = False) -> tuple[Tensor, Tensor]:
+        """Action texts -> right-padded ids (N, T) and mask (N, T); never truncated.
+
+        A text over `max_action_tokens` raises, or with `drop_overlong` gets an all-False mask row (scored -inf
+        by `sequence_scores`, so verification never picks it).
+        """
         seqs = self.tokenizer(texts, add_special_tokens=False)["input_ids"]
-        longest = max(len(s) for s in seqs)
-        if longest > self.config.max_action_tokens:
+        cap = self.config.max_action_tokens
+        too_long = [len(s) > cap for s in seqs]
+        if any(too_long) and not drop_overlong:
             raise ValueError(
-                f"An action text has {longest} tokens, more than `max_action_tokens`={self.config.max_action_tokens}. "
+                f"An action text has {max(len(s) for s in seqs)} tokens, more than `max_action_tokens`={cap}. "
                 "Raise --policy.max_action_tokens or lower --policy.fast_scale (coarser coefficients)."
             )
+        seqs = [[] if long else s for s, long in zip(seqs, too_long, strict=True)]
+        if not any(seqs):
+            seqs[0] = [self.tokenizer.pad_token_id]  # keep T >= 1; the row stays masked out below
+            ids, mask = pad_sequences(seqs, self.tokenizer.pad_token_id, side="right", device=device)
+            return ids, torch.zeros_like(mask)
         return pad_sequences(seqs, self.tokenizer.pad_token_id, side="right", device=device)
 
     def score_action_ids(self, prefix: Prefix, ids: Tensor, mask: Tensor) -> Tensor:
         """Verify: mean log-prob of each action text over the cached prefix. ids, mask (B*M, T) -> (B*M,).
 
         One forward of all B*M texts over the prefix cache expanded to B*M; the prefix is never recomputed.
+        The M drafts of a sample share its last prompt position's logits (`first_rows`, no copy).
         """
         repeats = ids.shape[0] // prefix.pad_mask.shape[0]
         cache = expand_cache(prefix.cache, repeats)
         attn = torch.cat([prefix.pad_mask.repeat_interleave(repeats, 0), mask], dim=1).long()  # (B*M, P+T)
         pos = prefix.next_position.repeat_interleave(repeats, 0)[:, None] + torch.arange(ids.shape[1], device=ids.device)
         hidden, _ = self.backbone.run_lm(self.backbone.embed_tokens(ids), attn, pos, past_key_values=cache, use_cache=True)
-        logits = self.backbone.lm_logits(hidden[:, :-1])  # (B*M, T-1, V): the last position predicts nothing
-        first = prefix.last_logits.repeat_interleave(repeats, 0)  # (B*M, V)
-        return sequence_scores(token_logprobs(first, logits, ids), mask)
+        logits = self.backbone.lm_logits(hidden[:, :-1])  # (B*M, T-1, V): row j predicts ids[:, j+1]
+        rows = torch.arange(ids.shape[0], device=ids.device) // repeats  # draft n belongs to sample n // M
+        return sequence_scores(token_logprobs(prefix.last_logits, logits, ids, first_rows=rows), mask)
 
     # ---- training -----------------------------------------------------------------------------------------
 
@@ -292,11 +307,26 @@ class ADVLAModel(nn.Module):
         return prev.repeat_interleave(num_drafts, 0)  # (B*M, T', A)
 
     def verify(self, prefix: Prefix, drafts: Tensor) -> Tensor:
-        """Render every draft (B, M, H, A) as action text and score it over the cached prefix: (B, M)."""
+        """Render every draft (B, M, H, A) as action text and score it over the cached prefix: (B, M).
+
+        A draft whose text exceeds `max_action_tokens` (a wild draft of an untrained or off-distribution model)
+        scores -inf and is never chosen; if every draft of a sample does, that is an error that says what to
+        change, not a silent pick.
+        """
         B, M = drafts.shape[:2]
         texts = self.codec.encode(drafts.reshape(B * M, self.horizon, self.action_dim).float().cpu())
-        ids, mask = self.tokenize_action_text(texts, drafts.device)
-        return self.score_action_ids(prefix, ids, mask).reshape(B, M)
+        ids, mask = self.tokenize_action_text(texts, drafts.device, drop_overlong=True)
+        scores = self.score_action_ids(prefix, ids, mask).reshape(B, M)
+        hopeless = torch.isneginf(scores).all(dim=1)
+        if bool(hopeless.any()):
+            longest = max(len(t) for t in texts)
+            raise ValueError(
+                f"Every one of the {M} drafts of sample(s) {hopeless.nonzero().flatten().tolist()} renders to more "
+                f"than `max_action_tokens`={self.config.max_action_tokens} tokens (longest text: {longest} "
+                "characters), so none can be verified. Raise --policy.max_action_tokens, lower --policy.fast_scale, "
+                "or check that the checkpoint was trained on this robot's action space."
+            )
+        return scores
 
     def sample_actions(
         self,
@@ -345,11 +375,34 @@ class ADVLAModel(nn.Module):
             self._grammar_vocab = vocab
         return self._grammar_vocab
 
+    def grammar_token_ids(self, device) -> Tensor:
+        """The ids of `grammar_vocab()` as a (K,) tensor on `device`, built once per device (not per token)."""
+        device = torch.device(device)
+        ids = self._grammar_ids.get(device)
+        if ids is None:
+            ids = self._grammar_ids[device] = torch.tensor([t for t, _ in self.grammar_vocab()], device=device)
+        return ids
+
+    def grammar_logits(self, hidden: Tensor) -> Tensor:
+        """Final hidden states (B, D) -> (B, K) logits of the K grammar tokens, in `grammar_vocab()` order.
+
+        Constrained greedy decoding only ever compares these K logits, so the LM head is applied to its K rows
+        alone (K ~ 10-100 against a vocabulary of up to ~50k). Backbones that do not expose their head as
+        `vlm.lm_head` (an nn.Linear) get the full head, then the K columns.
+        """
+        ids = self.grammar_token_ids(hidden.device)
+        head = getattr(getattr(self.backbone, "vlm", None), "lm_head", None)
+        if isinstance(head, nn.Linear):
+            return nn.functional.linear(hidden, head.weight[ids], None if head.bias is None else head.bias[ids])
+        return self.backbone.lm_logits(hidden)[..., ids]
+
     def _constrained_argmax(self, logits: Tensor, text: str) -> tuple[int, str] | None:
-        """Highest-logit token that keeps `text` a valid prefix of the codec grammar, or None."""
+        """Highest-logit token that keeps `text` a valid prefix of the codec grammar, or None.
+
+        logits (K,): the grammar tokens' logits, in `grammar_vocab()` order (`grammar_logits`).
+        """
         vocab = self.grammar_vocab()
-        cand = logits[torch.tensor([t for t, _ in vocab], device=logits.device)]
-        for j in torch.argsort(cand, descending=True).tolist():
+        for j in torch.argsort(logits, descending=True).tolist():
             tid, piece = vocab[j]
             if not text and piece[0] == " ":  # the grammar allows leading blanks; decoding never emits them
                 continue
@@ -366,7 +419,7 @@ class ADVLAModel(nn.Module):
         texts, done = [""] * B, [False] * B
         attn = prefix.pad_mask.long()
         pos = prefix.next_position.clone()
-        logits = prefix.last_logits  # (B, V)
+        logits = prefix.last_logits[:, self.grammar_token_ids(device)]  # (B, K) grammar tokens only
         for _ in range(self.config.max_action_tokens):
             next_ids = torch.full((B, 1), self.tokenizer.pad_token_id, dtype=torch.long, device=device)
             for b in range(B):
@@ -386,7 +439,7 @@ class ADVLAModel(nn.Module):
                 self.backbone.embed_tokens(next_ids), attn, pos[:, None], past_key_values=cache, use_cache=True
             )
             pos = pos + 1
-            logits = self.backbone.lm_logits(hidden[:, -1])
+            logits = self.grammar_logits(hidden[:, -1])  # (B, K)
         decoded = self.codec.decode(texts)
         actions = decoded.actions.to(device)
         valid = decoded.valid.to(device)

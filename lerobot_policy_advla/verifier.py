@@ -16,20 +16,28 @@ import torch
 from torch import Tensor
 
 
-def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor) -> Tensor:
+def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor, first_rows: Tensor | None = None) -> Tensor:
     """log p(target_j | prefix, target_<j) for every j.
 
     Args:
-        first_logits: (N, V) logits at the last prefix position (predict targets[:, 0]).
+        first_logits: (N, V) logits at the last prefix position (predict targets[:, 0]); or (B, V) shared by
+            several rows, with `first_rows` (N,) saying which row of `first_logits` each target row uses
+            (M drafts of one prompt share its last-position logits: no (N, V) copy is made).
         logits: (N, T', V) logits at action positions 0..T'-1, T' >= T - 1 (row j predicts targets[:, j+1]).
         targets: (N, T) token ids.
     Returns:
         (N, T) float32 log-probabilities.
+
+    Computed as logit(target) - logsumexp(logits), the log-softmax's value at the target, without
+    materializing an (N, T, V) log-softmax (with a ~49k vocabulary that costs as much as the LM pass itself).
     """
     T = targets.shape[1]
-    stacked = torch.cat([first_logits[:, None], logits[:, : T - 1]], dim=1).float()  # (N, T, V)
-    logp = torch.log_softmax(stacked, dim=-1)
-    return logp.gather(-1, targets[..., None]).squeeze(-1)  # (N, T)
+    rest = logits[:, : T - 1].float()  # (N, T-1, V)
+    tail = rest.gather(-1, targets[:, 1:, None]).squeeze(-1) - torch.logsumexp(rest, dim=-1)  # (N, T-1)
+    first = first_logits.float()
+    rows = torch.arange(targets.shape[0], device=targets.device) if first_rows is None else first_rows
+    head = first[rows, targets[:, 0]] - torch.logsumexp(first, dim=-1)[rows]  # (N,)
+    return torch.cat([head[:, None], tail], dim=1)  # (N, T)
 
 
 def sequence_scores(logprobs: Tensor, mask: Tensor) -> Tensor:

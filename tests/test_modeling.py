@@ -9,7 +9,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy, hold_padded_steps
-from lerobot_policy_advla.verifier import sequence_scores, token_logprobs
+from lerobot_policy_advla.verifier import select_drafts, sequence_scores, token_logprobs
 
 KV_ATOL = 1e-4  # cached verify vs naive full forward (fp32)
 
@@ -81,6 +81,45 @@ def test_token_logprobs_alignment():
     lp = token_logprobs(first, logits, torch.tensor([[1, 0]]))
     torch.testing.assert_close(lp, torch.log(torch.tensor([[0.6, 0.7]])))
     assert lp.shape == (1, 2) and V == first.shape[-1]
+
+
+def test_token_logprobs_shared_first_rows_equal_log_softmax():
+    g = torch.Generator().manual_seed(0)
+    B, M, T, V = 2, 3, 4, 11
+    first = torch.randn(B, V, generator=g)
+    logits = torch.randn(B * M, T - 1, V, generator=g)
+    targets = torch.randint(0, V, (B * M, T), generator=g)
+    rows = torch.arange(B * M) // M
+    stacked = torch.cat([first[rows][:, None], logits], dim=1)  # (B*M, T, V), the plain definition
+    expected = torch.log_softmax(stacked, -1).gather(-1, targets[..., None]).squeeze(-1)
+    torch.testing.assert_close(token_logprobs(first, logits, targets, first_rows=rows), expected)
+
+
+@torch.no_grad()
+def test_overlong_drafts_score_minus_inf_and_all_overlong_raises(policy_and_batch):
+    policy, batch = policy_and_batch
+    model = policy.model
+    images, ids, mask = _inputs(policy, batch)
+    prefix = model.prefill(images, ids, mask)
+    drafts = model.draft(prefix, 3, noise=_noise(policy.config, 2, 3, seed=7))  # (2, 3, H, A)
+    wild = 25.0 * torch.randn(drafts.shape[2:], generator=torch.Generator().manual_seed(8))  # (H, A)
+    drafts[0, 1] = wild  # a wild draft: every DCT coefficient large, its text longer than any normal one
+    lengths = [len(s) for s in model.tokenizer(model.codec.encode(drafts.reshape(6, *drafts.shape[2:])),
+                                               add_special_tokens=False)["input_ids"]]
+    cap = max(lengths[:1] + lengths[2:])  # every draft but the wild one fits
+    assert lengths[1] > cap
+    old = model.config.max_action_tokens
+    model.config.max_action_tokens = cap
+    try:
+        scores = model.verify(prefix, drafts)
+        assert torch.isneginf(scores[0, 1]) and torch.isfinite(scores[0, [0, 2]]).all()
+        assert torch.isfinite(scores[1]).all()
+        assert select_drafts(scores, "argmin").index[0] != 1
+        drafts[1] = wild  # now every draft of sample 1 is too long
+        with pytest.raises(ValueError, match="Every one of the 3 drafts of sample.*max_action_tokens"):
+            model.verify(prefix, drafts)
+    finally:
+        model.config.max_action_tokens = old
 
 
 @torch.no_grad()

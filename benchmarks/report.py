@@ -1,0 +1,59 @@
+"""Copy the benchmarks' own markdown outputs (benchmarks/results/*.md) into the Results section of benchmarks/README.md.
+
+    python benchmarks/report.py            # rewrites the text between the RESULTS markers, nothing else
+
+The tables in the README are then exactly what the scripts printed (each file carries its command and machine).
+Order: latency, training throughput, verifier ablations, simulation; within a kind, by file name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+BEGIN, END = "<!-- RESULTS:BEGIN (written by benchmarks/report.py) -->", "<!-- RESULTS:END -->"
+ORDER = ("latency", "train_throughput", "verifier", "sim_success")
+
+
+def collect(results: Path) -> list[Path]:
+    files = sorted(results.glob("*.md"))
+    rank = {name: i for i, name in enumerate(ORDER)}
+    return sorted(files, key=lambda p: (next((rank[k] for k in ORDER if p.stem.startswith(k)), len(ORDER)), p.name))
+
+
+def section(results: Path, readme_dir: Path) -> str:
+    parts = []
+    for md in collect(results):
+        text = md.read_text().strip()
+        text = text.replace("\n# ", "\n#### ").removeprefix("# ")  # demote the scripts' titles under Results
+        png = md.with_suffix(".png")
+        plot = f"\n\n![{md.stem}]({png.relative_to(readme_dir).as_posix()})" if png.is_file() else ""
+        parts.append(f"### {text}{plot}\n\n<sub>source: `{md.relative_to(readme_dir).as_posix()}` and `.json`</sub>")
+    return "\n\n".join(parts) if parts else "_No measurements recorded yet._"
+
+
+def update(readme: Path, results: Path) -> str:
+    text = readme.read_text()
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{readme} has no {BEGIN} ... {END} markers; add them where the Results belong.")
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    new = f"{head}{BEGIN}\n\n{section(results, readme.parent)}\n\n{END}{tail}"
+    readme.write_text(new)
+    return new
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--readme", type=Path, default=HERE / "README.md")
+    p.add_argument("--results", type=Path, default=HERE / "results")
+    a = p.parse_args(argv)
+    update(a.readme, a.results)
+    print(f"updated {a.readme} from {len(collect(a.results))} result file(s)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,244 @@
+"""MetaWorld success rate of `adv`, `diffusion` and `ar` on the same weights (the paper's matched comparison).
+
+    python benchmarks/sim_success.py --checkpoint <out>/train/checkpoints/last/pretrained_model \
+        --tasks button-press-topdown-v3 --episodes 20 --max-steps 500
+
+Every mode runs the same tasks and seeds (seeds start_seed .. start_seed + episodes - 1 per task), through
+LeRobot's own evaluation loop (`lerobot_eval.eval_policy`: `make_env`, `preprocess_observation`, the env and
+policy processors, `select_action`), with no video rendering. Only the inference mode (and nothing else) is
+switched on the one loaded policy between runs.
+
+Budget: --max-steps caps each episode (MetaWorld's own limit is 500; an episode succeeds as soon as the task
+does), --episodes sets the number of seeds per task. Renderer: `fast` lowers the shadow-map resolution to 1024
+and turns off multisampling; at the policy's input size the frames stay within a few 1/255 of MetaWorld's
+default render (measured per task, `renderer_check` in the JSON), at about 2-3x fewer ms per step. `default`
+renders exactly as lerobot-eval does (what the demo's recorder trains on).
+
+Intervals: 95% Wilson per mode; adv - diffusion (and adv - ar) as a paired bootstrap over (task, seed) episodes.
+Writes <out>.json and <out>.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla for checkpoints' config.json)
+
+logger = logging.getLogger("sim_success")
+RENDERERS = {"fast": {"shadowsize": 1024, "offsamples": 0}, "default": {}}
+
+
+# ---- env -----------------------------------------------------------------------------------------------------
+
+
+def metaworld_env(sub_env):
+    """The `lerobot.envs.metaworld.MetaworldEnv` under gymnasium wrappers."""
+    return sub_env.unwrapped
+
+
+def configure(vec_env, renderer: str, max_steps: int) -> None:
+    """Apply the renderer quality and the step budget to every sub-env of a LeRobot MetaWorld vector env.
+
+    The render quality must be set before MuJoCo's offscreen context exists (it is created on the first render),
+    so it is applied right after the lazy `MetaworldEnv._ensure_env` builds the simulator.
+    """
+    settings = RENDERERS[renderer]
+    for sub in vec_env.envs:
+        env = metaworld_env(sub)
+        env._max_episode_steps = max_steps  # what lerobot_eval.rollout reads as its step limit
+        if not settings:
+            continue
+        build = env._ensure_env
+
+        def ensure(env=env, build=build):
+            fresh = env._env is None
+            build()
+            if fresh:
+                quality = env._env.model.vis.quality
+                for key, value in settings.items():
+                    setattr(quality, key, value)
+
+        env._ensure_env = ensure
+
+
+def make_vec_env(task: str, n_envs: int, renderer: str, max_steps: int):
+    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+    from lerobot.envs.factory import make_env
+
+    env_cfg = MetaworldEnvConfig(task=task)
+    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)
+    vec_env = envs[task][0]
+    configure(vec_env, renderer, max_steps)
+    return env_cfg, vec_env
+
+
+def renderer_check(task: str, renderer: str, image_size: int) -> dict:
+    """Largest and mean |renderer - default| of the seed-0 reset frame at the policy's input size, in 1/255."""
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    from lerobot_policy_advla.demo.metaworld_data import policy_image
+
+    frames = []
+    for name in (renderer, "default"):
+        env = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
+        if RENDERERS[name]:
+            env._ensure_env()
+            for key, value in RENDERERS[name].items():
+                setattr(env._env.model.vis.quality, key, value)
+        obs, _ = env.reset(seed=0)
+        frames.append(policy_image(obs["pixels"], image_size))
+        env.close()
+    diff = (frames[0] - frames[1]).abs() * 255
+    return {"renderer": renderer, "mean_abs_diff_255": float(diff.mean()), "max_abs_diff_255": float(diff.max()),
+            "image_size": image_size}
+
+
+# ---- evaluation ----------------------------------------------------------------------------------------------
+
+
+def load_policy(checkpoint: Path, env_cfg, device: str):
+    """As lerobot-eval does: `make_policy(cfg, env_cfg)` and the checkpoint's processors."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.factory import make_env_pre_post_processors
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    cfg.pretrained_path = str(checkpoint)
+    cfg.device = device
+    policy = make_policy(cfg=cfg, env_cfg=env_cfg).eval()
+    pre, post = make_pre_post_processors(
+        policy_cfg=cfg, pretrained_path=str(checkpoint),
+        preprocessor_overrides={"device_processor": {"device": device}, "rename_observations_processor": {"rename_map": {}}},
+    )
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=cfg)
+    return policy, pre, post, env_pre, env_post
+
+
+def evaluate(policy, procs, vec_env, mode: str, episodes: int, start_seed: int) -> dict:
+    from lerobot.scripts.lerobot_eval import eval_policy
+
+    pre, post, env_pre, env_post = procs
+    policy.config.inference_mode = mode
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        info = eval_policy(vec_env, policy, env_pre, env_post, pre, post, n_episodes=episodes,
+                           max_episodes_rendered=0, start_seed=start_seed)
+    per_episode = info["per_episode"]
+    return {"successes": [bool(e["success"]) for e in per_episode], "seeds": [int(e["seed"]) for e in per_episode],
+            "wall_s": time.perf_counter() - t0}
+
+
+def paired_difference(a: list[bool], b: list[bool]) -> dict:
+    d = np.asarray(a, float) - np.asarray(b, float)
+    lo, hi = common.bootstrap_ci(d)
+    return {"points": 100 * float(d.mean()), "ci95_points": [100 * lo, 100 * hi], "n": int(d.size)}
+
+
+def run(args) -> dict:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = common.machine_info(args.device)
+    per_task: dict[str, dict] = {}
+    checks = []
+    for task in args.tasks:
+        env_cfg, vec_env = make_vec_env(task, args.batch_size, args.renderer, args.max_steps)
+        policy, *procs = load_policy(args.checkpoint, env_cfg, args.device)
+        image_size = policy.config.image_size or policy.model.backbone.native_image_size
+        if args.renderer != "default":
+            checks.append({"task": task, **renderer_check(task, args.renderer, image_size)})
+        per_task[task] = {mode: evaluate(policy, procs, vec_env, mode, args.episodes, args.start_seed)
+                          for mode in args.modes}
+        vec_env.close()
+    common.finish_machine_info(info)
+    modes = {}
+    for mode in args.modes:
+        succ = [s for task in args.tasks for s in per_task[task][mode]["successes"]]
+        lo, hi = common.wilson_interval(sum(succ), len(succ))
+        modes[mode] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
+                       "episodes": len(succ), "wall_s": sum(per_task[t][mode]["wall_s"] for t in args.tasks)}
+    flat = {m: [s for t in args.tasks for s in per_task[t][m]["successes"]] for m in args.modes}
+    diffs = {f"adv_minus_{m}": paired_difference(flat["adv"], flat[m]) for m in args.modes if m != "adv"
+             and "adv" in flat}
+    targets = {}
+    if "adv_minus_diffusion" in diffs:
+        d = diffs["adv_minus_diffusion"]
+        targets["adv_minus_diffusion_points"] = {"value": d["points"], "ci95": d["ci95_points"], "target": ">= 3",
+                                                 "met": d["points"] >= 3}
+    return {"benchmark": "sim_success", "command": " ".join(["python", *sys.argv]), "machine": info,
+            "setup": {"checkpoint": str(args.checkpoint), "tasks": args.tasks, "modes": args.modes,
+                      "episodes_per_task": args.episodes, "start_seed": args.start_seed, "max_steps": args.max_steps,
+                      "renderer": args.renderer, "batch_size": args.batch_size},
+            "renderer_check": checks, "modes": modes, "paired_differences": diffs, "per_task": per_task,
+            "targets": targets}
+
+
+def render_markdown(result: dict) -> str:
+    s = result["setup"]
+    rows = [[m, f"{100 * r['success_rate']:.1f}%", f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]",
+             f"{r['successes']}/{r['episodes']}", r["wall_s"]] for m, r in result["modes"].items()]
+    drows = [[k, d["points"], f"[{d['ci95_points'][0]:.1f}, {d['ci95_points'][1]:.1f}]", d["n"]]
+             for k, d in result["paired_differences"].items()]
+    checks = "; ".join(f"{c['task']}: mean {c['mean_abs_diff_255']:.2f}/255, max {c['max_abs_diff_255']:.0f}/255"
+                       for c in result["renderer_check"]) or "default renderer"
+    return "\n".join([
+        f"# MetaWorld success: {', '.join(s['tasks'])}",
+        "",
+        f"Command: `{result['command']}`",
+        "",
+        f"Machine: {common.machine_line(result['machine'])}.",
+        "",
+        f"{s['episodes_per_task']} seeds per task from {s['start_seed']}, at most {s['max_steps']} steps, renderer "
+        f"`{s['renderer']}` (vs default frame: {checks}).",
+        "",
+        common.markdown_table(["mode", "success", "95% CI (Wilson)", "successes", "wall s"], rows),
+        "",
+        common.markdown_table(["paired difference", "points", "95% CI", "episodes"], drows),
+        "",
+    ])
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--tasks", type=lambda s: s.split(","), default=["button-press-topdown-v3"])
+    p.add_argument("--modes", type=lambda s: s.split(","), default=["adv", "diffusion", "ar"])
+    p.add_argument("--episodes", type=int, default=10, help="seeds per task")
+    p.add_argument("--start-seed", type=int, default=1000)
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--renderer", choices=sorted(RENDERERS), default="fast")
+    p.add_argument("--batch-size", type=int, default=1, help="envs stepped together (batched inference)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--out", type=Path, help="output stem (default benchmarks/results/sim_success)")
+    args = p.parse_args(argv)
+    if args.episodes % args.batch_size:
+        p.error(f"--episodes ({args.episodes}) must be a multiple of --batch-size ({args.batch_size})")
+    return args
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    args = parse_args(argv)
+    result = run(args)
+    out = args.out or common.RESULTS_DIR / "sim_success"
+    common.write_json(out.with_suffix(".json"), result)
+    md = render_markdown(result)
+    out.with_suffix(".md").write_text(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,351 @@
+"""Smoke variants of the scripts in `benchmarks/`: each runs end to end at a tiny size and writes its outputs.
+
+They check that the scripts run and that what they write is internally consistent (phases add up to the total,
+rates are rates, intervals contain their estimate, the held-out episodes are the untrained ones), not the
+numbers themselves: those are measurements, recorded under benchmarks/results/ by full runs.
+
+The verifier ablations run on a checkpoint trained here by `lerobot-train` (a few steps, the last dataset episode
+held out) and on its `--policy.action_codec=bins` sibling for the codec ablation (trained in-process on the same
+episodes). The simulation benchmark runs an untrained checkpoint with MetaWorld's features for a few steps.
+`test_optimized_inference_matches_the_legacy_code` is the behavioural check of the inference optimizations.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import TINY_OVERRIDES, cli, run_cli, write_dataset
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+TRAIN_STEPS = 3
+EPISODES = 4  # the last one is held out
+SMALL_POLICY = [
+    "--policy.chunk_size=8", "--policy.n_action_steps=4", "--policy.num_drafts=4", "--policy.tiny_hidden_size=64",
+    "--policy.tiny_num_layers=2", "--policy.tiny_image_size=32", "--policy.expert_hidden_size=64",
+    "--policy.expert_num_layers=2",
+]
+
+
+@pytest.fixture(scope="module")
+def smolvlm_tokenizer_json(smollm2_tokenizer, tmp_path_factory):
+    """Points the benchmarks' SmolLM2 tokenizer (also in their subprocesses) at the session fixture's, converted once
+    per machine, instead of a second GGUF conversion into ~/.cache/advla_benchmarks."""
+    path = tmp_path_factory.mktemp("smollm2") / "tokenizer.json"
+    smollm2_tokenizer.backend_tokenizer.save(str(path))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ADVLA_SMOLLM2_TOKENIZER_JSON", str(path))
+        yield path
+
+
+def _train(dataset: Path, out: Path) -> Path:
+    run_cli([
+        cli("lerobot-train"), "--policy.type=advla", "--policy.vlm_model_name=tiny", "--policy.device=cpu",
+        "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}",
+        f"--dataset.episodes={json.dumps(list(range(EPISODES - 1)))}", f"--steps={TRAIN_STEPS}", "--batch_size=4",
+        "--num_workers=0", f"--save_freq={TRAIN_STEPS}", "--log_freq=1", f"--output_dir={out}",
+        "--wandb.enable=false", "--seed=0", *SMALL_POLICY,
+    ], cwd=out.parent)
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def _bins_sibling(ckpt: Path, dataset: Path, out: Path) -> Path:
+    """The same recipe with `action_codec=bins`, trained in-process for a few steps on the same training episodes
+    (a second lerobot-train run would double this file's time); processors and train_config are the sibling's
+    (same features and stats, same episode split)."""
+    import shutil
+
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    cfg.action_codec, cfg.codec_num_bins = "bins", 32
+    torch.manual_seed(0)
+    policy = ADVLAPolicy(cfg)
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(ckpt))
+    ds = LeRobotDataset("local/advla_tiny", root=dataset, episodes=list(range(EPISODES - 1)),
+                        delta_timestamps={"action": [i / 10 for i in range(cfg.chunk_size)]})
+    items = [ds[i] for i in range(0, len(ds), len(ds) // 4)][:4]
+    batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
+    batch = pre({**batch, "task": [it["task"] for it in items]})
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    for _ in range(TRAIN_STEPS):
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.save_pretrained(out)
+    for f in ckpt.iterdir():
+        if f.name.startswith("policy_") or f.name == "train_config.json":
+            shutil.copy(f, out / f.name)
+    return out
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench_ckpt")
+    dataset = write_dataset(root / "ds", n_episodes=EPISODES, episode_len=16)
+    fast = _train(dataset, root / "fast")
+    return {"dataset": dataset, "fast": fast, "bins": _bins_sibling(fast, dataset, root / "bins")}
+
+
+def _read(stem: Path) -> dict:
+    assert stem.with_suffix(".md").is_file(), f"{stem}.md was not written"
+    return json.loads(stem.with_suffix(".json").read_text())
+
+
+def _check_machine(info: dict) -> None:
+    assert info["torch_threads"] >= 1 and info["load_avg_1min_start"] >= 0 and "load_avg_1min_end" in info
+
+
+# ---- latency -------------------------------------------------------------------------------------------------
+
+
+def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
+    import latency
+
+    stem = tmp_path / "lat"
+    latency.main(["--reps", "2", "--warmup", "0", "--drafts", "1,8", "--chunk-size", "4", "--action-dim", "3",
+                  "--state-dim", "3", "--ar-max-tokens", "24", "--skip-memory", "--out", str(stem)])
+    res = _read(stem)
+    _check_machine(res["machine"])
+    rows = res["rows"]
+    assert {"adv M=1", "adv M=8", "diffusion", "ar", "smolvla 10 steps", "adv M=8 (before)"} <= set(rows)
+    assert any(name.startswith("ar@T=") for name in rows)
+    for M in (1, 8):
+        row = rows[f"adv M={M}"]
+        phases = sum(row["phases"][p]["median_ms"] for p in ("prefill", "draft", "render", "verify", "select"))
+        assert 0.3 * row["total"]["median_ms"] < phases < 3 * row["total"]["median_ms"], (row, phases)
+        assert row["action_tokens"] > 1 and math.isfinite(row["verify_over_floor"]) and row["verify_over_floor"] > 0
+    t = res["targets"]
+    assert {"verify_over_floor_M8", "ar_over_adv_M8", "adv_M8_over_diffusion", "latency_vs_M"} <= set(t)
+    assert t["verify_over_floor_M8"]["met"] == (t["verify_over_floor_M8"]["value"] <= 1.2)
+    assert res["model_sizes"]["advla"]["params"] > 0 and res["model_sizes"]["smolvla 10 steps"]["params"] > 0
+    assert "| adv M=8 |" in stem.with_suffix(".md").read_text()
+
+
+def test_cpu_memory_probe_sees_a_calls_transient_tensors():
+    """In a probe process (glibc mmap threshold fixed at 4 KiB) the sampled resident set sees the ~1 MB a call
+    holds at its peak (three 320 KB activations alive at a time, 200 times over), even after warm-up calls."""
+    import subprocess
+
+    import common
+
+    code = f"""
+import json, sys, torch
+sys.path.insert(0, {str(BENCH)!r})
+import common
+lin = torch.nn.Linear(256, 1024)
+def fn():
+    x, acc = torch.randn(80, 256), 0.0
+    for _ in range(200):
+        y = lin(x); z = y * 2; acc += float(z[0, 0])
+    return acc
+for _ in range(5): fn()
+print(json.dumps(common.peak_memory_mb(fn, torch.device("cpu"))))
+"""
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **common.MEMORY_PROBE_ENV},
+                         capture_output=True, text=True, timeout=120, check=True)
+    mb = json.loads(out.stdout.strip().splitlines()[-1])["peak_extra_mb"]
+    assert 0.6 < mb < 4, mb
+
+
+def test_latency_phase_recipe_is_sample_actions():
+    """The breakdown re-runs the phases with the model's own methods: it must return what sample_actions does."""
+    import common
+    import latency
+
+    setup = common.PolicySetup(features=common.Features(image_size=32, state_dim=4, action_dim=4), chunk_size=8)
+    policy, pre = common.build_advla(setup, **{k: v for k, v in TINY_OVERRIDES.items() if k != "chunk_size"})
+    batch = pre(setup.features.raw_batch(2, seed=3))
+    inputs = (policy._images(batch), *policy._prompt(batch))
+    noise = latency.smooth_noise(2, 4, 8, 4, torch.Generator().manual_seed(0))
+    clock = latency.PhaseClock(torch.device("cpu"))
+    index, chosen = latency.adv_phases(policy.model, *inputs, noise, clock)
+    out = policy.model.sample_actions(*inputs, mode="adv", num_drafts=4, noise=noise)
+    assert torch.equal(index, out.chosen) and torch.equal(chosen, out.actions)
+    assert set(clock.times) >= {"prefill", "draft", "render", "verify", "select", "verify_floor"}
+
+
+def test_smolvlm2_500m_size_has_the_real_parameter_count(smolvlm_tokenizer_json):
+    """The GPU size is SmolVLM2-500M's architecture (about 507M parameters), built on the meta device here; its
+    tokenizer names SmolVLM's image tokens, as LeRobot's SmolVLA requires."""
+    import common
+    from transformers import SmolVLMForConditionalGeneration
+
+    tok = common.smolvlm_tokenizer()
+    assert tok.fake_image_token_id == 49152 and tok.global_image_token_id == 49154
+    cfg = common.smolvlm_config("smolvlm2-500m", tok)
+    with torch.device("meta"):
+        model = SmolVLMForConditionalGeneration(cfg)
+    n = sum(p.numel() for p in model.parameters())
+    assert 480e6 < n < 530e6, n
+    assert cfg.text_config.num_hidden_layers == 32 and cfg.vision_config.image_size == 512
+
+
+@pytest.mark.parametrize("tokenizer", ["tiny", "smollm2"])
+@torch.no_grad()
+def test_optimized_inference_matches_the_legacy_code(tokenizer, request, tmp_path):
+    """The optimizations (cache expansion by views, log-probs as logit - logsumexp in verify, the LM head
+    restricted to the grammar's tokens in AR decoding, grammar ids built once) change costs only: the same verify
+    scores (to float rounding) and ranking, the same decoded text, as the previous code."""
+    import common
+    import latency
+    import legacy_inference
+
+    from lerobot_policy_advla.modeling_advla import expand_cache
+
+    setup = common.PolicySetup(features=common.Features(image_size=32, state_dim=4, action_dim=4), chunk_size=8)
+    overrides = {k: v for k, v in TINY_OVERRIDES.items() if k != "chunk_size"}
+    if tokenizer == "smollm2":  # SmolLM2's 49k vocabulary, through a local SmolVLM folder of the same sizes
+        request.getfixturevalue("smolvlm_tokenizer_json")
+        common.prepare_folder(setup, tmp_path, common.advla_config(setup, **overrides))
+        overrides.update(vlm_model_name=str(setup.folder), load_vlm_weights=False)
+    policy, pre = common.build_advla(setup, **overrides, max_action_tokens=64)
+    model = policy.model
+    batch = pre(setup.features.raw_batch(2, seed=5))
+    inputs = (policy._images(batch), *policy._prompt(batch))
+    prefix = model.prefill(*inputs)
+    new_cache, old_cache = expand_cache(prefix.cache, 3), legacy_inference.expand_cache(prefix.cache, 3)
+    assert all(torch.equal(a, b) for a, b in zip(_tensors(new_cache), _tensors(old_cache), strict=True))
+    drafts = model.draft(prefix, 4, noise=latency.smooth_noise(2, 4, 8, 4, torch.Generator().manual_seed(1)))
+    run_new = lambda: (model.verify(prefix, drafts), model.decode_ar(prefix))  # noqa: E731
+    (scores, ar), (scores_old, ar_old) = run_new(), legacy_inference.patched(model, run_new)()
+    torch.testing.assert_close(scores, scores_old, atol=1e-5, rtol=0)  # logsumexp form of the same log-probs
+    assert torch.equal(scores.argsort(1), scores_old.argsort(1))  # same ranking of the drafts
+    assert ar.texts == ar_old.texts and torch.equal(ar.valid, ar_old.valid)
+    assert all(t.strip() for t in ar.texts)  # something was decoded
+
+
+def _tensors(cache) -> list[torch.Tensor]:
+    return [t for k, v, _ in cache for t in (k, v)]
+
+
+# ---- training throughput -------------------------------------------------------------------------------------
+
+
+def test_train_throughput_smoke(smolvlm_tokenizer_json, tmp_path):
+    import train_throughput
+
+    stem = tmp_path / "tp"
+    train_throughput.main(["--reps", "1", "--warmup", "1", "--batch-size", "2", "--skip-memory", "--out", str(stem)])
+    res = _read(stem)
+    _check_machine(res["machine"])
+    for name in ("advla", "smolvla"):
+        row = res["rows"][name]
+        assert row["samples_per_s"] == pytest.approx(2 / (row["step"]["median_ms"] / 1e3))
+        assert 0 < row["trainable_params"] <= row["params"]
+    t = res["targets"]["advla_over_smolvla_throughput"]
+    assert t["value"] == pytest.approx(res["rows"]["advla"]["samples_per_s"] / res["rows"]["smolvla"]["samples_per_s"])
+
+
+# ---- verifier ablations --------------------------------------------------------------------------------------
+
+
+def test_verifier_ablations_smoke(checkpoints, tmp_path):
+    import verifier
+
+    stem = tmp_path / "ver"
+    verifier.main(["--checkpoint", str(checkpoints["fast"]), "--dataset-root", str(checkpoints["dataset"]),
+                   "--repo-id", "local/advla_tiny", "--compare-checkpoint", str(checkpoints["bins"]),
+                   "--max-frames", "4", "--batch-size", "4", "--sigmas", "0,0.5,2", "--out", str(stem)])
+    res = _read(stem)
+    assert stem.with_suffix(".png").stat().st_size > 10_000
+    assert res["setup"]["episodes"] == [EPISODES - 1]  # the one episode lerobot-train did not see
+    main = res["main"]
+    M = main["num_drafts"]
+    assert M == 4 and main["frames"] == 4
+    for source in ("ground_truth", "draft"):
+        for row in main["noise_robustness"][source]:
+            assert 0 <= row["ci95"][0] <= row["pick_rate"] <= row["ci95"][1] <= 1 and row["n"] == 4
+    kth = [k["mean"] for k in main["kth_best"]["mse"]]
+    sel = main["selection"]
+    assert len(kth) == M and kth[0] == pytest.approx(sel["argmin"]["mean"])
+    assert sel["oracle"]["mean"] <= min(kth) + 1e-9 and sel["oracle"]["mean"] <= sel["expected_random"]["mean"]
+    assert sel["expected_random"]["mean"] == pytest.approx(sum(kth) / M)  # every draft is some K-th best
+    assert 0 <= main["language"]["chosen_changed_rate"] <= 1 and main["language"]["swap_instruction"]
+    assert [c["action_codec"] for c in res["codec_ablation"]] == ["textual_fast", "bins"]
+    assert set(res["targets"]) == {"clean_pick_rate_sigma0.5", "argmin_below_random", "error_rises_with_K"}
+
+
+def test_held_out_episodes_come_from_train_config(checkpoints):
+    import verifier
+
+    assert verifier.held_out_episodes(checkpoints["fast"], EPISODES) == [EPISODES - 1]
+
+
+# ---- simulation ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def metaworld_checkpoint(tmp_path_factory):
+    pytest.importorskip("metaworld")
+    from lerobot.configs import FeatureType
+    from lerobot.envs.configs import MetaworldEnv
+    from lerobot.envs.utils import env_to_policy_features
+    from lerobot.policies.factory import make_policy_config, make_pre_post_processors
+
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    out = tmp_path_factory.mktemp("mw_ckpt")
+    features = env_to_policy_features(MetaworldEnv(task="button-press-topdown-v3"))
+    cfg = make_policy_config(
+        "advla", device="cpu",
+        input_features={k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
+        output_features={k: v for k, v in features.items() if v.type is FeatureType.ACTION},
+        **{**TINY_OVERRIDES, "tiny_image_size": 32},
+    )
+    torch.manual_seed(0)
+    ADVLAPolicy(cfg).save_pretrained(out)
+    box = {"min": -torch.ones(4), "max": torch.ones(4), "q01": -torch.ones(4), "q99": torch.ones(4),
+           "mean": torch.zeros(4), "std": torch.ones(4)}
+    pre, post = make_pre_post_processors(cfg, dataset_stats={"observation.state": box, "action": box})
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    return out
+
+
+def test_sim_success_smoke(metaworld_checkpoint, tmp_path):
+    import sim_success
+
+    stem = tmp_path / "sim"
+    sim_success.main(["--checkpoint", str(metaworld_checkpoint), "--episodes", "1", "--max-steps", "4",
+                      "--out", str(stem)])
+    res = _read(stem)
+    assert set(res["modes"]) == {"adv", "diffusion", "ar"}
+    for mode, row in res["modes"].items():
+        assert row["episodes"] == 1 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1, mode
+        assert res["per_task"]["button-press-topdown-v3"][mode]["seeds"] == [1000]  # same seed for every mode
+    assert set(res["paired_differences"]) == {"adv_minus_diffusion", "adv_minus_ar"}
+    check = res["renderer_check"][0]
+    assert check["renderer"] == "fast" and check["mean_abs_diff_255"] < 5  # fast frames ~ default frames
+
+
+# ---- README results ------------------------------------------------------------------------------------------
+
+
+def test_report_copies_the_scripts_outputs_into_the_readme(tmp_path):
+    import report
+
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "sim_success.md").write_text("# MetaWorld success: x\n\n| mode | success |\n|---|---|\n| adv | 50% |\n")
+    (results / "latency_cpu_tiny.md").write_text("# Latency per chunk\n\n| variant | median ms |\n|---|---|\n| adv M=8 | 1 |\n")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n\n## Results\n\n{report.BEGIN}\nold\n{report.END}\n\nafter\n")
+    text = report.update(readme, results)
+    body = text.split(report.BEGIN)[1].split(report.END)[0]
+    assert "old" not in body and "| adv M=8 | 1 |" in body and "| adv | 50% |" in body
+    assert body.index("Latency per chunk") < body.index("MetaWorld success")  # fixed order: latency first
+    assert text.startswith("intro") and text.rstrip().endswith("after")
+    assert report.update(readme, results) == text  # idempotent
