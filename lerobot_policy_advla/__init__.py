@@ -1,9 +1,10 @@
 """ADVLA (Action Draft and Verify) as a LeRobot policy plugin: ``--policy.type=advla``.
 
-Importing the package only registers the config and the processor steps with LeRobot; the model code (torch
-modules, transformers) is imported on first use of `ADVLAPolicy`.
+Importing the package only registers the config, the processor steps and the `advla_metaworld` env config with
+LeRobot; the model code (torch modules, transformers) is imported on first use of `ADVLAPolicy`.
 """
 
+from . import metaworld_env  # registers --env.type=advla_metaworld
 from .configuration_advla import ADVLAConfig
 from .processor_advla import make_advla_pre_post_processors
 

@@ -1,7 +1,8 @@
 """`advla-demo --quick`: the README's main job end to end (record -> lerobot-train -> lerobot-eval x2 -> report).
 
-Slow (a few minutes on 2 cores: MetaWorld renders at 480 px and a failed eval episode runs 500 steps), but it is
-the one test that shows the whole method through LeRobot's own tools, so CI runs it.
+Slow (a few minutes on 2 cores: recording, 150 training steps, two evaluations whose episodes are capped at 100
+steps through `--env.type=advla_metaworld`), but it is the one test that shows the whole method through LeRobot's
+own tools, so CI runs it.
 """
 
 from __future__ import annotations
@@ -34,7 +35,10 @@ def test_quick_demo_writes_a_complete_report(tmp_path):
     for name in ("record", "train", "eval_adv", "eval_diffusion"):
         assert name in report["commands"]
     assert "lerobot-train" in report["commands"]["train"] and "lerobot-eval" in report["commands"]["eval_adv"]
+    cap = report["plan"]["eval_episode_length"]
+    assert f"--env.episode_length={cap}" in report["commands"]["eval_adv"] and cap < 500
     md = (out / "report.md").read_text()
     assert "| adv |" in md and "| diffusion |" in md and "report.png" in md
+    assert f"after {cap} steps" in md  # the report says which episode cap its success rates were taken with
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()

@@ -32,10 +32,11 @@ class DemoPlan:
     task: str = "button-press-topdown-v3"
     episodes: int = 30  # recorded expert episodes (the last `held_out` are not trained on)
     held_out: int = 2
-    steps: int = 1200
+    steps: int = 2400
     batch_size: int = 8
-    num_workers: int = 1  # one loader process overlaps PNG decoding with the update on 2 cores
+    num_workers: int = 0  # on 2 cores a loader process slows the update more than it hides (0.37 vs 0.5 s/step)
     eval_episodes: int = 5
+    eval_episode_length: int = 300  # `--env.episode_length` of advla_metaworld (LeRobot's MetaWorld: always 500)
     chunk_size: int = 20
     n_action_steps: int = 10
     num_drafts: int = 8
@@ -52,7 +53,8 @@ class DemoPlan:
         return list(range(self.episodes - self.held_out, self.episodes))
 
 
-QUICK = DemoPlan(episodes=6, held_out=1, steps=150, eval_episodes=1, num_drafts=4, num_workers=0)
+QUICK = DemoPlan(episodes=6, held_out=1, steps=150, eval_episodes=1, eval_episode_length=100, num_drafts=4,
+                 num_workers=0)
 
 
 def lerobot_bin(name: str) -> str:
@@ -113,8 +115,9 @@ def eval_command(plan: DemoPlan, checkpoint: Path, mode: str, out: Path) -> list
         f"--policy.path={checkpoint}",
         f"--policy.inference_mode={mode}",
         "--policy.device=cpu",
-        "--env.type=metaworld",
+        "--env.type=advla_metaworld",  # LeRobot's MetaWorld env with the episode cap honoured
         f"--env.task={plan.task}",
+        f"--env.episode_length={plan.eval_episode_length}",
         f"--eval.n_episodes={plan.eval_episodes}",
         "--eval.batch_size=1",
         f"--seed={plan.seed}",
@@ -163,12 +166,15 @@ def parse_args(argv: list[str] | None) -> tuple[DemoPlan, Path, bool, Path | Non
     p.add_argument("--episodes", type=int)
     p.add_argument("--steps", type=int)
     p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--eval-episode-length", type=int,
+                   help="steps per evaluation episode, 1..500 (500 = LeRobot's MetaWorld as it is)")
     p.add_argument("--quiet", action="store_true", help="do not stream lerobot's output")
     p.add_argument("--dataset", type=Path, help="reuse a recording made by an earlier advla-demo (skips step 1)")
     a = p.parse_args(argv)
     plan = QUICK if a.quick else DemoPlan()
     changes = {k: v for k, v in {"task": a.task, "episodes": a.episodes, "steps": a.steps,
-                                 "eval_episodes": a.eval_episodes}.items() if v is not None}
+                                 "eval_episodes": a.eval_episodes,
+                                 "eval_episode_length": a.eval_episode_length}.items() if v is not None}
     plan = replace(plan, **changes)
     if plan.episodes <= plan.held_out:
         p.error(f"--episodes must exceed the {plan.held_out} held-out episode(s); got {plan.episodes}")
@@ -228,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     evals = {}
     for mode in ("adv", "diffusion"):
         t0 = time.perf_counter()
-        print(f"[3/4] lerobot-eval on {plan.task}, {plan.eval_episodes} episode(s), inference_mode={mode}", flush=True)
+        print(f"[3/4] lerobot-eval on {plan.task}, {plan.eval_episodes} episode(s) of at most "
+              f"{plan.eval_episode_length} steps, inference_mode={mode}", flush=True)
         eval_out = (out / f"eval_{mode}").resolve()
         cmd = eval_command(plan, checkpoint, mode, eval_out)
         commands[f"eval_{mode}"] = shlex.join(cmd)

@@ -20,7 +20,8 @@ def _plot(result: dict, path: Path) -> None:
     axes[0].bar_label(bars, fmt="%.0f%%")
     axes[0].set_ylim(0, 105)
     axes[0].set_ylabel("success rate (%)")
-    axes[0].set_title(f"lerobot-eval {result['plan']['task']}\n{n} episode(s) per mode, same weights")
+    cap = result["plan"].get("eval_episode_length", 500)
+    axes[0].set_title(f"lerobot-eval {result['plan']['task']}\n{n} episode(s) per mode (<= {cap} steps), same weights")
 
     v = result["verifier"]
     axes[1].hist([v["perplexity_rejected"], v["perplexity_chosen"]], bins=30, label=["rejected", "chosen"],
@@ -57,6 +58,10 @@ def _markdown(result: dict, plot_name: str) -> str:
         "| inference mode | success | episodes | eval wall (s) |",
         "|---|---|---|---|",
         *[f"| {m} | {e['pc_success']:.0f}% | {e['n_episodes']} | {e['eval_s']:.0f} |" for m, e in ev.items()],
+        "",
+        f"Episodes end at success or after {plan.get('eval_episode_length', 500)} steps "
+        "(`--env.type=advla_metaworld`; LeRobot's own MetaWorld env always allows 500, so a policy that succeeds "
+        "later than the cap counts as a failure here). Seeds start at the eval seed, disjoint from the recorded ones.",
         "",
         f"Verifier on {s['frames']} held-out frames, M={s['num_drafts']} drafts each "
         f"(MSE in normalized action units):",
