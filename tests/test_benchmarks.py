@@ -127,9 +127,11 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
         phases = sum(row["phases"][p]["median_ms"] for p in ("prefill", "draft", "render", "verify", "select"))
         assert 0.3 * row["total"]["median_ms"] < phases < 3 * row["total"]["median_ms"], (row, phases)
         assert row["action_tokens"] > 1 and math.isfinite(row["verify_over_floor"]) and row["verify_over_floor"] > 0
+        # the LM-forward floor is the body plus the head: never below the body alone
+        assert row["verify_over_lm_forward"] <= row["verify_over_floor"]
     t = res["targets"]
-    assert {"verify_over_floor_M8", "ar_over_adv_M8", "adv_M8_over_diffusion", "latency_vs_M"} <= set(t)
-    assert t["verify_over_floor_M8"]["met"] == (t["verify_over_floor_M8"]["value"] <= 1.2)
+    assert {"verify_over_lm_forward_M8", "ar_over_adv_M8", "adv_M8_over_diffusion", "latency_vs_M"} <= set(t)
+    assert t["verify_over_lm_forward_M8"]["met"] == (t["verify_over_lm_forward_M8"]["value"] <= 1.2)
     assert res["model_sizes"]["advla"]["params"] > 0 and res["model_sizes"]["smolvla 10 steps"]["params"] > 0
     assert "| adv M=8 |" in stem.with_suffix(".md").read_text()
 
@@ -174,7 +176,7 @@ def test_latency_phase_recipe_is_sample_actions():
     index, chosen = latency.adv_phases(policy.model, *inputs, noise, clock)
     out = policy.model.sample_actions(*inputs, mode="adv", num_drafts=4, noise=noise)
     assert torch.equal(index, out.chosen) and torch.equal(chosen, out.actions)
-    assert set(clock.times) >= {"prefill", "draft", "render", "verify", "select", "verify_floor"}
+    assert set(clock.times) >= {"prefill", "draft", "render", "verify", "select", "verify_floor", "lm_forward_floor"}
 
 
 def test_smolvlm2_500m_size_has_the_real_parameter_count(smolvlm_tokenizer_json):

@@ -102,7 +102,7 @@ def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path) -
         f"--batch_size={plan.batch_size}",
         f"--num_workers={plan.num_workers}",
         f"--save_freq={plan.steps}",
-        f"--log_freq={max(1, plan.steps // 20)}",
+        f"--log_freq={log_freq(plan)}",
         f"--seed={plan.seed}",
         "--wandb.enable=false",
         f"--output_dir={out}",
@@ -125,14 +125,16 @@ def eval_command(plan: DemoPlan, checkpoint: Path, mode: str, out: Path) -> list
     ]
 
 
-def parse_losses(log: str) -> list[dict[str, float]]:
+def parse_losses(log: str, log_freq: int) -> list[dict[str, float]]:
+    """The loss lines of a lerobot-train log. LeRobot prints steps rounded (`1K`, `2K`), so a row's step is its
+    position times `log_freq` (lerobot-train logs every `log_freq` steps, starting at step `log_freq`)."""
     rows = []
     for line in log.splitlines():
         m = re.search(r"step:(\S+) .*? loss:([0-9.]+)", line)
         if not m:
             continue
-        row = {"step": _count(m.group(1)), "loss": float(m.group(2))}
-        for key in ("loss_ar", "loss_fm"):
+        row = {"step": (len(rows) + 1) * log_freq, "loss": float(m.group(2))}
+        for key in ("loss_ar", "loss_fm", "ar_token_acc"):
             k = re.search(rf"{key}:([0-9.]+)", line)
             if k:
                 row[key] = float(k.group(1))
@@ -140,10 +142,8 @@ def parse_losses(log: str) -> list[dict[str, float]]:
     return rows
 
 
-def _count(text: str) -> int:
-    """LeRobot logs steps as 150, 1K, 2K ..."""
-    scale = {"K": 1_000, "M": 1_000_000}.get(text[-1], 1)
-    return int(float(text.rstrip("KM")) * scale)
+def log_freq(plan: DemoPlan) -> int:
+    return max(1, plan.steps // 20)
 
 
 def read_eval(out: Path) -> dict:
@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "plan": asdict(plan),
         "recording": rec,
-        "losses": parse_losses(train_log),
+        "losses": parse_losses(train_log, log_freq(plan)),
         "eval": evals,
         "verifier": stats.to_dict(),
         "timings_s": timings,

@@ -44,6 +44,12 @@ def _plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _every(rows: list, n: int) -> list:
+    """About n rows spread over `rows`, always with the last one (and never twice)."""
+    picked = rows[:: max(1, len(rows) // n)]
+    return picked + rows[-1:] if rows and picked[-1] is not rows[-1] else picked
+
+
 def _markdown(result: dict, plot_name: str) -> str:
     plan, ev, s, t = result["plan"], result["eval"], result["verifier"]["summary"], result["timings_s"]
     losses = result["losses"]
@@ -82,10 +88,11 @@ def _markdown(result: dict, plot_name: str) -> str:
         f"{rec['episodes']} expert episodes ({rec['frames']} frames, seeds {rec['seeds'][:1]}..{rec['seeds'][-1:]}), "
         f"{plan['held_out']} held out; {plan['steps']} steps at batch {plan['batch_size']}.",
         "",
-        "| step | loss | L_AR | L_FM |",
-        "|---|---|---|---|",
-        *[f"| {r['step']} | {r['loss']:.3f} | {r.get('loss_ar', float('nan')):.3f} | {r.get('loss_fm', float('nan')):.3f} |"
-          for r in losses[:: max(1, len(losses) // 8)] + losses[-1:]],
+        "| step | loss | L_AR | L_FM | AR token accuracy |",
+        "|---|---|---|---|---|",
+        *[f"| {r['step']} | {r['loss']:.3f} | {r.get('loss_ar', float('nan')):.3f} | {r.get('loss_fm', float('nan')):.3f} "
+          f"| {r.get('ar_token_acc', float('nan')):.3f} |"
+          for r in _every(losses, 8)],
         "",
         "## Time",
         "",
