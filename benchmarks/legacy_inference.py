@@ -3,7 +3,8 @@
 `patched(model, fn)` returns a call that runs `fn` with these versions installed on `model` (and the module-level
 `expand_cache` of `modeling_advla`), then restores the current ones. What changed:
 - `expand_cache`: repeat_interleave copies -> broadcast views (one copy of the prefix fewer per expansion);
-- `score_action_ids`: concatenated (B*M, T, V) log-softmax -> logit(target) - logsumexp (same math);
+- `score_action_ids`: prompt logits repeated M times and concatenated to the (B*M, T-1, V) logits before the
+  log-softmax -> first token from the shared prompt logits, log-softmax over the rest (same math);
 - `_constrained_argmax` / `decode_ar`: the candidate ids tensor rebuilt per token and the full LM head every step
   -> ids built once and the head applied to the grammar's K tokens only (`grammar_logits`).
 Results are the same (decoded text identical, verify scores to float rounding: tests/test_benchmarks.py checks it);

@@ -28,12 +28,13 @@ def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor, first_
     Returns:
         (N, T) float32 log-probabilities.
 
-    Computed as logit(target) - logsumexp(logits), the log-softmax's value at the target, without
-    materializing an (N, T, V) log-softmax (with a ~49k vocabulary that costs as much as the LM pass itself).
+    The first position and the rest are handled apart: no (N, T, V) concatenation of the two (with a ~49k
+    vocabulary that copy cost as much as the LM pass). Measured on (8, 60, 49152) fp32 CPU logits, log_softmax +
+    gather (88 ms) beats cross_entropy (99 ms) and logit(target) - logsumexp (121 ms).
     """
     T = targets.shape[1]
     rest = logits[:, : T - 1].float()  # (N, T-1, V)
-    tail = rest.gather(-1, targets[:, 1:, None]).squeeze(-1) - torch.logsumexp(rest, dim=-1)  # (N, T-1)
+    tail = torch.log_softmax(rest, dim=-1).gather(-1, targets[:, 1:, None]).squeeze(-1)  # (N, T-1)
     first = first_logits.float()
     rows = torch.arange(targets.shape[0], device=targets.device) if first_rows is None else first_rows
     head = first[rows, targets[:, 0]] - torch.logsumexp(first, dim=-1)[rows]  # (N,)
