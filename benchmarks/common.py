@@ -338,6 +338,13 @@ def _json_default(obj):
     raise TypeError(f"not JSON serializable: {type(obj).__name__}")
 
 
+def write_outputs(stem: Path, result: dict, markdown: str) -> None:
+    """<stem>.json (everything) and <stem>.md (the tables); the markdown is also printed."""
+    write_json(stem.with_suffix(".json"), result)
+    stem.with_suffix(".md").write_text(markdown)
+    print(markdown)
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     def fmt(v):
         if isinstance(v, float):

@@ -506,10 +506,7 @@ def main(argv=None) -> int:
     if args.memory_probe:
         return 0
     out = args.out or common.RESULTS_DIR / f"latency_{torch.device(args.device).type}_{args.size}"
-    common.write_json(out.with_suffix(".json"), result)
-    md = render_markdown(result)
-    out.with_suffix(".md").write_text(md)
-    print(md)
+    common.write_outputs(out, result, render_markdown(result))
     return 0
 
 

@@ -233,10 +233,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     result = run(args)
     out = args.out or common.RESULTS_DIR / "sim_success"
-    common.write_json(out.with_suffix(".json"), result)
-    md = render_markdown(result)
-    out.with_suffix(".md").write_text(md)
-    print(md)
+    common.write_outputs(out, result, render_markdown(result))
     return 0
 
 
