@@ -19,6 +19,7 @@ through its Hub code path (`--policy.vlm_model_name=<folder>`), so both policies
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -333,6 +334,24 @@ def _json_default(obj):
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serializable: {type(obj).__name__}")
+
+
+def add_setup_args(p: argparse.ArgumentParser, *, reps: int, warmup: int) -> None:
+    """The arguments latency.py and train_throughput.py share: model size and device, the batch's features, the
+    timing rounds, the thread count, the wait for a quiet machine, and the memory probe."""
+    p.add_argument("--size", choices=SIZES, default="tiny")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--chunk-size", type=int, default=10)
+    p.add_argument("--cameras", type=int, default=1)
+    p.add_argument("--state-dim", type=int, default=8)
+    p.add_argument("--action-dim", type=int, default=7)
+    p.add_argument("--reps", type=int, default=reps)
+    p.add_argument("--warmup", type=int, default=warmup)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--max-load", type=float, default=None, help="wait for the 1-min load average to drop below this")
+    p.add_argument("--wait-quiet", type=float, default=0.0, help="seconds to wait for --max-load at most")
+    p.add_argument("--skip-memory", action="store_true")
+    p.add_argument("--memory-probe", type=Path, help=argparse.SUPPRESS)  # internal: see memory_probe
 
 
 def write_outputs(stem: Path, result: dict, markdown: str) -> None:

@@ -464,8 +464,7 @@ def render_markdown(result: dict) -> str:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--size", choices=common.SIZES, default="tiny")
-    p.add_argument("--device", default="cpu")
+    common.add_setup_args(p, reps=20, warmup=3)
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
     p.add_argument("--advla-backbone", choices=["tiny", "folder"], default="tiny",
                    help="size tiny: ADVLA's built-in backbone (byte tokenizer, 260 tokens) or the SmolVLA baseline's "
@@ -473,24 +472,13 @@ def parse_args(argv=None):
     p.add_argument("--drafts", type=lambda s: [int(x) for x in s.split(",")], default=[1, 2, 4, 8, 16])
     p.add_argument("--num-steps", type=int, default=4, help="ADVLA Euler steps")
     p.add_argument("--smolvla-steps", type=int, default=10)
-    p.add_argument("--chunk-size", type=int, default=10)
-    p.add_argument("--cameras", type=int, default=1)
-    p.add_argument("--state-dim", type=int, default=8)
-    p.add_argument("--action-dim", type=int, default=7)
     p.add_argument("--task", default="pick up the red cube and place it in the bowl")
     p.add_argument("--checkpoint", help="a trained ADVLA pretrained_model folder (natural drafts and AR lengths)")
     p.add_argument("--ar-max-tokens", type=int, default=None,
                    help="cap free AR decoding (default: the config's max_action_tokens); for quick smoke runs")
-    p.add_argument("--reps", type=int, default=20)
-    p.add_argument("--warmup", type=int, default=3)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--max-load", type=float, default=None, help="wait for the 1-min load average to drop below this")
-    p.add_argument("--wait-quiet", type=float, default=0.0, help="seconds to wait for --max-load at most")
     p.add_argument("--skip-smolvla", action="store_true")
     p.add_argument("--skip-before", action="store_true", help="do not time the pre-optimization code")
-    p.add_argument("--skip-memory", action="store_true")
     p.add_argument("--out", type=Path, help="output stem (default benchmarks/results/latency_<device>_<size>)")
-    p.add_argument("--memory-probe", type=Path, help=argparse.SUPPRESS)  # internal: see common.memory_probe
     argv = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)
     args.argv = argv

@@ -140,22 +140,10 @@ def render_markdown(result: dict) -> str:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--size", choices=common.SIZES, default="tiny")
-    p.add_argument("--device", default="cpu")
+    common.add_setup_args(p, reps=10, warmup=2)
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="bfloat16: bf16 autocast")
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--chunk-size", type=int, default=10)
-    p.add_argument("--cameras", type=int, default=1)
-    p.add_argument("--state-dim", type=int, default=8)
-    p.add_argument("--action-dim", type=int, default=7)
-    p.add_argument("--reps", type=int, default=10)
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--max-load", type=float, default=None)
-    p.add_argument("--wait-quiet", type=float, default=0.0)
-    p.add_argument("--skip-memory", action="store_true")
     p.add_argument("--out", type=Path)
-    p.add_argument("--memory-probe", type=Path, help=argparse.SUPPRESS)  # internal: see common.memory_probe
     argv = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)
     args.argv = argv
