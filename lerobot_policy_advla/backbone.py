@@ -6,7 +6,8 @@ ADVLA touches a backbone through five operations only (so any VLM family can be 
     embed_tokens(ids (B, L))                         -> (B, L, D)       the LM's input embedding table
     run_lm(embeds (B, L, D), attention_mask (B, P+L), position_ids (B, L), past_key_values, use_cache)
                                                      -> (hidden (B, L, D) after the final norm, cache)
-    lm_logits(hidden (B, L, D))                      -> (B, L, V)       the LM head
+    lm_logits(hidden (B, L, D), token_ids=None)      -> (B, L, V)       the LM head (or only the K columns of
+                                                                        `token_ids` (K,): (B, L, K))
     native_image_size                                   the square side the vision tower expects
 
 Implemented here for the SmolVLM / Idefics3 family (LeRobot's default SmolVLM2) and for the built-in ``tiny``
@@ -53,7 +54,9 @@ class VLMBackbone(Protocol):
         use_cache: bool = False,
     ) -> tuple[Tensor, object]: ...
 
-    def lm_logits(self, hidden: Tensor) -> Tensor: ...
+    def lm_logits(self, hidden: Tensor, token_ids: Tensor | None = None) -> Tensor:
+        """(..., D) -> (..., V) logits; with `token_ids` (K,), only those K columns, in that order."""
+        ...
 
     def vision_parameters(self) -> list[nn.Parameter]: ...
 
@@ -100,8 +103,12 @@ class SmolVLMBackbone(nn.Module):
         )
         return out.last_hidden_state, out.past_key_values  # (B, L, D), cache or None
 
-    def lm_logits(self, hidden: Tensor) -> Tensor:
-        return self.vlm.lm_head(hidden)  # (B, L, V)
+    def lm_logits(self, hidden: Tensor, token_ids: Tensor | None = None) -> Tensor:
+        head = self.vlm.lm_head
+        if token_ids is None:
+            return head(hidden)  # (B, L, V)
+        # only K rows of the head: constrained decoding compares K grammar tokens of a vocabulary of up to ~50k
+        return nn.functional.linear(hidden, head.weight[token_ids], None if head.bias is None else head.bias[token_ids])
 
     def vision_parameters(self) -> list[nn.Parameter]:
         return list(self.vlm.model.vision_model.parameters())

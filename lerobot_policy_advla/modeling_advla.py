@@ -387,14 +387,9 @@ class ADVLAModel(nn.Module):
         """Final hidden states (B, D) -> (B, K) logits of the K grammar tokens, in `grammar_vocab()` order.
 
         Constrained greedy decoding only ever compares these K logits, so the LM head is applied to its K rows
-        alone (K ~ 10-100 against a vocabulary of up to ~50k). Backbones that do not expose their head as
-        `vlm.lm_head` (an nn.Linear) get the full head, then the K columns.
+        alone (K ~ 10-100 against a vocabulary of up to ~50k; `VLMBackbone.lm_logits(..., token_ids=)`).
         """
-        ids = self.grammar_token_ids(hidden.device)
-        head = getattr(getattr(self.backbone, "vlm", None), "lm_head", None)
-        if isinstance(head, nn.Linear):
-            return nn.functional.linear(hidden, head.weight[ids], None if head.bias is None else head.bias[ids])
-        return self.backbone.lm_logits(hidden)[..., ids]
+        return self.backbone.lm_logits(hidden, token_ids=self.grammar_token_ids(hidden.device))
 
     def _constrained_argmax(self, logits: Tensor, text: str) -> tuple[int, str] | None:
         """Highest-logit token that keeps `text` a valid prefix of the codec grammar, or None.
