@@ -17,6 +17,7 @@ TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, rand
 
 InferenceMode = Literal["adv", "diffusion", "ar"]
 Selection = Literal["argmin", "kth", "random", "first"]
+VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
 ActionFrame = Literal["absolute", "chunk_relative"]
@@ -85,6 +86,16 @@ class ADVLAConfig(PreTrainedConfig):
         selection: ``argmin`` (lowest perplexity), ``kth`` (K-th lowest, `selection_k`), ``random``,
             ``first`` (the first draft, i.e. diffusion-only with verification logged).
         selection_k: K for ``kth`` (1 = argmin).
+        verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
+            paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the
+            text's total log-likelihood), ``grammar_mean`` (mean, with the softmax over the codec grammar's
+            tokens only; cheaper with a large vocabulary). Measured in benchmarks/verification_sweep.py.
+        adaptive_drafts: Adaptive M (0 = off: always `num_drafts`). Draft this many first; a sample whose
+            drafts agree (mean pairwise squared distance, normalized units, <= `draft_agreement`) executes its
+            first draft without drafting more or verifying; the others draft up to `num_drafts` (the same
+            noises fixed M would use) and are verified as usual.
+        draft_agreement: The agreement threshold of `adaptive_drafts` (see benchmarks/verification_sweep.py
+            for how it was calibrated).
         ar_invalid_fallback: What ``ar`` mode executes when the decoded text is invalid: ``diffusion``
             (one flow-matching draft, counted in the diagnostics) or ``error`` (raise).
 
@@ -147,6 +158,9 @@ class ADVLAConfig(PreTrainedConfig):
     num_steps: int = 4
     selection: Selection = "argmin"
     selection_k: int = 1
+    verify_score: VerifyScore = "mean"
+    adaptive_drafts: int = 0
+    draft_agreement: float = 1e-3
     ar_invalid_fallback: ArFallback = "diffusion"
 
     # Training
@@ -178,6 +192,7 @@ class ADVLAConfig(PreTrainedConfig):
         super().__post_init__()
         _check_choice("inference_mode", self.inference_mode, InferenceMode)
         _check_choice("selection", self.selection, Selection)
+        _check_choice("verify_score", self.verify_score, VerifyScore)
         _check_choice("action_codec", self.action_codec, ActionCodecName)
         _check_choice("ar_invalid_fallback", self.ar_invalid_fallback, ArFallback)
         _check_choice("action_frame", self.action_frame, ActionFrame)
@@ -187,6 +202,14 @@ class ADVLAConfig(PreTrainedConfig):
                      "expert_num_layers", "expert_num_heads", "fast_scale", "selection_k"):
             _check_positive(name, getattr(self, name))
         _check_positive("fm_loss_weight", self.fm_loss_weight, allow_zero=True)
+        _check_positive("adaptive_drafts", self.adaptive_drafts, allow_zero=True)
+        _check_positive("draft_agreement", self.draft_agreement, allow_zero=True)
+        if self.adaptive_drafts and not 2 <= self.adaptive_drafts < self.num_drafts:
+            raise ValueError(
+                f"`adaptive_drafts` must be 0 (off) or in [2, num_drafts) (agreement needs two drafts; at "
+                f"num_drafts it would never save one). Got adaptive_drafts={self.adaptive_drafts}, "
+                f"num_drafts={self.num_drafts}."
+            )
         if self.n_obs_steps != 1:
             raise ValueError(f"`n_obs_steps` must be 1 (ADVLA conditions on the current frame). Got {self.n_obs_steps}.")
         if self.n_action_steps > self.chunk_size:

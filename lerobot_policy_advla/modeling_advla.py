@@ -33,7 +33,7 @@ from .configuration_advla import ADVLAConfig
 from .expert import ActionExpert, ExpertContext
 from .image_ops import resize_with_pad
 from .textual_fast import make_codec
-from .verifier import select_drafts, sequence_scores, token_logprobs
+from .verifier import draft_spread, select_drafts, sequence_scores, token_logprobs
 
 logger = logging.getLogger(__name__)
 
@@ -102,6 +102,8 @@ class ADVLAOutput:
     margin: Tensor | None = None  # (B,) score(best) - score(second best)
     valid: Tensor | None = None  # (B,) ar mode: decoded text was valid
     texts: list[str] = field(default_factory=list)  # ar mode: decoded action text
+    num_drafted: Tensor | None = None  # (B,) drafts made per sample (adv; < num_drafts where adaptive M stopped)
+    agreed: Tensor | None = None  # (B,) adaptive M: the first drafts agreed, the first one was executed unverified
 
 
 class ADVLAModel(nn.Module):
@@ -135,6 +137,7 @@ class ADVLAModel(nn.Module):
         self.rtc_processor = None
         self._grammar_vocab: list[tuple[int, str]] | None = None
         self._grammar_ids: dict[torch.device, Tensor] = {}  # grammar_vocab's ids as a tensor, per device
+        self._grammar_lookup: dict[torch.device, Tensor] = {}  # token id -> index in grammar_vocab (-1: not one)
 
     # ---- prefix -------------------------------------------------------------------------------------------
 
@@ -188,19 +191,53 @@ class ADVLAModel(nn.Module):
         return pad_sequences(seqs, self.tokenizer.pad_token_id, side="right", device=device)
 
     def score_action_ids(self, prefix: Prefix, ids: Tensor, mask: Tensor) -> Tensor:
-        """Verify: mean log-prob of each action text over the cached prefix. ids, mask (B*M, T) -> (B*M,).
+        """Verify: the score of each action text over the cached prefix. ids, mask (B*M, T) -> (B*M,).
+
+        `config.verify_score` says how token log-probabilities become a score (verifier.sequence_scores): the
+        paper's ``mean`` over the full vocabulary, ``sum``, or ``grammar_mean`` (log-softmax over the codec
+        grammar's tokens only).
+        """
+        grammar = self.config.verify_score == "grammar_mean"
+        logprobs = self.action_token_logprobs(prefix, ids, mask, grammar_only=grammar)  # (B*M, T)
+        return sequence_scores(logprobs, mask, reduction="sum" if self.config.verify_score == "sum" else "mean")
+
+    def action_token_logprobs(self, prefix: Prefix, ids: Tensor, mask: Tensor, *, grammar_only: bool = False) -> Tensor:
+        """log p(token j | prefix, tokens < j) of each action text over the cached prefix: (B*M, T) float32.
 
         One forward of all B*M texts over the prefix cache expanded to B*M; the prefix is never recomputed.
-        The M drafts of a sample share its last prompt position's logits (`first_rows`, no copy).
+        The M drafts of a sample share its last prompt position's logits (`first_rows`, no copy). With
+        `grammar_only`, the softmax runs over the codec grammar's K tokens only (`grammar_vocab`): probability
+        the LM puts on tokens the grammar forbids is ignored, and the head is applied to K rows instead of V.
+        Padded positions (mask False) hold meaningless values; reduce with `verifier.sequence_scores`.
         """
         repeats = ids.shape[0] // prefix.pad_mask.shape[0]
         cache = expand_cache(prefix.cache, repeats)
         attn = torch.cat([prefix.pad_mask.repeat_interleave(repeats, 0), mask], dim=1).long()  # (B*M, P+T)
         pos = prefix.next_position.repeat_interleave(repeats, 0)[:, None] + torch.arange(ids.shape[1], device=ids.device)
         hidden, _ = self.backbone.run_lm(self.backbone.embed_tokens(ids), attn, pos, past_key_values=cache, use_cache=True)
-        logits = self.backbone.lm_logits(hidden[:, :-1])  # (B*M, T-1, V): row j predicts ids[:, j+1]
         rows = torch.arange(ids.shape[0], device=ids.device) // repeats  # draft n belongs to sample n // M
-        return sequence_scores(token_logprobs(prefix.last_logits, logits, ids, first_rows=rows), mask)
+        if not grammar_only:
+            logits = self.backbone.lm_logits(hidden[:, :-1])  # (B*M, T-1, V): row j predicts ids[:, j+1]
+            return token_logprobs(prefix.last_logits, logits, ids, first_rows=rows)
+        grammar = self.grammar_token_ids(ids.device)  # (K,)
+        logits = self.backbone.lm_logits(hidden[:, :-1], token_ids=grammar)  # (B*M, T-1, K)
+        return token_logprobs(prefix.last_logits[:, grammar], logits, self.grammar_positions(ids, mask), first_rows=rows)
+
+    def grammar_positions(self, ids: Tensor, mask: Tensor) -> Tensor:
+        """Token ids (N, T) -> their index in `grammar_vocab()` (N, T); padded positions map to 0.
+
+        Raises if a real (mask True) token is not a grammar token: action text is made of grammar tokens only.
+        """
+        lookup = self._grammar_lookup.get(ids.device)
+        if lookup is None:
+            grammar = self.grammar_token_ids(ids.device)
+            lookup = torch.full((max(len(self.tokenizer), int(grammar.max()) + 1),), -1, dtype=torch.long, device=ids.device)
+            lookup[grammar] = torch.arange(grammar.numel(), device=ids.device)
+            self._grammar_lookup[ids.device] = lookup
+        pos = lookup[ids]
+        if bool(((pos < 0) & mask.bool()).any()):
+            raise ValueError("An action text holds a token outside the codec grammar; it cannot be scored over it.")
+        return pos.clamp_min(0)
 
     # ---- training -----------------------------------------------------------------------------------------
 
@@ -348,16 +385,48 @@ class ADVLAModel(nn.Module):
         if mode == "ar":
             return self.decode_ar(prefix, noise=noise, generator=generator)
         M = 1 if mode == "diffusion" else (num_drafts or c.num_drafts)
+        if mode == "adv" and c.adaptive_drafts and c.adaptive_drafts < M:
+            return self._sample_adaptive(prefix, M, noise=noise, generator=generator, **rtc_kwargs)
         # 2. draft M chunks in one batch
         drafts = self.draft(prefix, M, noise=noise, generator=generator, **rtc_kwargs)  # (B, M, H, A)
         if mode == "diffusion":
             return ADVLAOutput(actions=drafts[:, 0], drafts=drafts)
-        # 3-4. render and verify all drafts in one pass over the cached prefix
+        # 3-5. render, verify all drafts in one pass over the cached prefix, select the continuous chunk
+        return self._verify_and_select(prefix, drafts, generator)
+
+    def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None) -> ADVLAOutput:
         scores = self.verify(prefix, drafts)  # (B, M)
-        # 5. select, return the continuous chunk
-        sel = select_drafts(scores, c.selection, k=c.selection_k, generator=generator)
+        sel = select_drafts(scores, self.config.selection, k=self.config.selection_k, generator=generator)
         chosen = drafts[torch.arange(drafts.shape[0], device=drafts.device), sel.index]  # (B, H, A)
-        return ADVLAOutput(actions=chosen, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin)
+        M = drafts.shape[1]
+        return ADVLAOutput(actions=chosen, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin,
+                           num_drafted=torch.full((drafts.shape[0],), M, device=drafts.device))
+
+    def _sample_adaptive(self, prefix: Prefix, M: int, *, noise=None, generator=None, **rtc_kwargs) -> ADVLAOutput:
+        """Adaptive M: draft `adaptive_drafts` first; samples whose drafts agree execute their first draft.
+
+        The noises are those fixed M would use (`noise` or one (B, M, H, A) draw from `generator`), so where
+        drafts disagree the M drafts, their scores and the choice equal fixed M's exactly. A batch drafts the
+        rest only if one of its samples disagrees; samples that agreed keep their first draft either way.
+        """
+        c = self.config
+        B, m0 = prefix.pad_mask.shape[0], c.adaptive_drafts
+        if noise is None:
+            shape = (B * M, self.horizon, self.action_dim)
+            noise = fm.sample_noise(shape, device=prefix.pad_mask.device, generator=generator)
+        noise = noise.reshape(B, M, self.horizon, self.action_dim)
+        first = self.draft(prefix, m0, noise=noise[:, :m0], **rtc_kwargs)  # (B, m0, H, A)
+        agree = draft_spread(first) <= c.draft_agreement  # (B,)
+        if bool(agree.all()):
+            return ADVLAOutput(actions=first[:, 0], drafts=first, num_drafted=torch.full_like(agree, m0, dtype=torch.long),
+                               agreed=agree)
+        rest = self.draft(prefix, M - m0, noise=noise[:, m0:], **rtc_kwargs)  # (B, M - m0, H, A)
+        out = self._verify_and_select(prefix, torch.cat([first, rest], dim=1), generator)
+        out.actions = torch.where(agree[:, None, None], first[:, 0], out.actions)
+        out.chosen = torch.where(agree, torch.zeros_like(out.chosen), out.chosen)
+        out.num_drafted = torch.where(agree, torch.full_like(out.num_drafted, m0), out.num_drafted)
+        out.agreed = agree
+        return out
 
     # ---- AR decoding (the "Model-FAST" baseline) -----------------------------------------------------------
 
@@ -612,6 +681,10 @@ class ADVLAPolicy(PreTrainedPolicy):
             )
         if out.valid is not None:
             d.update(ar_valid=out.valid.tolist(), ar_texts=out.texts)
+        if out.num_drafted is not None:
+            d["drafts_used"] = out.num_drafted.tolist()
+        if out.agreed is not None:
+            d["drafts_agreed"] = out.agreed.tolist()
         return d
 
     # ---- Hub and PEFT hooks (LeRobot's push_model_to_hub / wrap_with_peft call these) ----------------------

@@ -41,12 +41,19 @@ def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor, first_
     return torch.cat([head[:, None], tail], dim=1)  # (N, T)
 
 
-def sequence_scores(logprobs: Tensor, mask: Tensor) -> Tensor:
-    """Mean log-probability over valid tokens. logprobs, mask (N, T) -> (N,). Empty rows give -inf."""
+def sequence_scores(logprobs: Tensor, mask: Tensor, reduction: str = "mean") -> Tensor:
+    """Log-probability over valid tokens. logprobs, mask (N, T) -> (N,). Empty rows give -inf.
+
+    reduction: ``mean`` (length-normalized: the paper's score, perplexity = exp(-score)) or ``sum`` (the log
+    likelihood of the whole text: every draft encodes a chunk of the same size, so no length prior is needed).
+    """
+    if reduction not in ("mean", "sum"):
+        raise ValueError(f"reduction must be 'mean' or 'sum'. Got {reduction!r}.")
     mask = mask.to(logprobs.dtype)
     total = (logprobs * mask).sum(-1)
     count = mask.sum(-1)
-    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("-inf")))
+    value = total / count.clamp_min(1.0) if reduction == "mean" else total
+    return torch.where(count > 0, value, torch.full_like(total, float("-inf")))
 
 
 def perplexity(scores: Tensor) -> Tensor:
@@ -86,3 +93,20 @@ def select_drafts(
     else:
         raise ValueError(f"rule must be one of ['argmin', 'kth', 'random', 'first']. Got {rule!r}.")
     return Selection(index=index, rank_order=order, margin=margin)
+
+
+def pairwise_sq_distances(drafts: Tensor) -> Tensor:
+    """Mean squared distance between every two drafts of a sample: (B, M, H, A) -> (B, M, M), zero diagonal."""
+    flat = drafts.flatten(2)  # (B, M, H*A)
+    return torch.cdist(flat, flat).pow(2) / flat.shape[-1]
+
+
+def draft_spread(drafts: Tensor) -> Tensor:
+    """How much the M drafts of a sample disagree: their mean pairwise squared distance (B, M, H, A) -> (B,).
+
+    In normalized action units per element; 0 when all drafts are equal (M = 1 gives 0).
+    """
+    M = drafts.shape[1]
+    if M < 2:
+        return drafts.new_zeros(drafts.shape[0])
+    return pairwise_sq_distances(drafts).sum((1, 2)) / (M * (M - 1))

@@ -82,7 +82,9 @@ def run_logged(cmd: list[str], log_path: Path, *, quiet: bool) -> str:
     return text
 
 
-def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path) -> list[str]:
+def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path, *, episodes: list[int] | None = None,
+                  save_freq: int | None = None) -> list[str]:
+    """The demo's `lerobot-train` command (episodes: default `plan.train_episodes`; save_freq: default the end)."""
     return [
         lerobot_bin("lerobot-train"),
         "--policy.type=advla",
@@ -97,11 +99,11 @@ def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path) -
         f"--policy.scheduler_decay_steps={plan.steps}",
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={dataset_root}",
-        f"--dataset.episodes={json.dumps(plan.train_episodes)}",
+        f"--dataset.episodes={json.dumps(plan.train_episodes if episodes is None else episodes)}",
         f"--steps={plan.steps}",
         f"--batch_size={plan.batch_size}",
         f"--num_workers={plan.num_workers}",
-        f"--save_freq={plan.steps}",
+        f"--save_freq={save_freq or plan.steps}",
         f"--log_freq={log_freq(plan)}",
         f"--seed={plan.seed}",
         "--wandb.enable=false",

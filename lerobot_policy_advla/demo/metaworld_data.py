@@ -247,34 +247,8 @@ def record_metaworld_dataset(
             # only the reading backend; naming it skips the torchcodec probe (tracebacks without system FFmpeg)
             video_backend="pyav",
         )
-        with warnings.catch_warnings():
-            # every expert warns "Constant(s) may be too high. Environments clip response to [-1, 1]"
-            warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
-            seed = seed_start
-            while summary.episodes < n_episodes:
-                if summary.attempts >= _MAX_SEEDS_PER_EPISODE * n_episodes + 10:
-                    raise RuntimeError(
-                        f"{task}: the expert succeeded on only {summary.successes} of {summary.attempts} seeds "
-                        f"within max_steps={max_steps}; wanted {n_episodes} episodes"
-                    )
-                summary.attempts += 1
-                t0 = time.perf_counter()
-                n_success = _steps_to_success(env, seed, max_steps)
-                summary.screen_s += time.perf_counter() - t0
-                if n_success is None:
-                    summary.failed_seeds.append(seed)
-                    seed += 1
-                    continue
-                summary.successes += 1
-                length = _record_episode(env, dataset, seed, n_success, frames_after_success, limit, summary)
-                summary.seeds.append(seed)
-                summary.steps_to_success.append(n_success)
-                summary.episode_lengths.append(length)
-                summary.episodes += 1
-                summary.frames += length
-                bar.update(1)
-                bar.set_postfix(seed=seed, frames=summary.frames, render_s_per_frame=summary.render_s / summary.frames)
-                seed += 1
+        _record_seeds(env, dataset, summary, n_episodes=n_episodes, seed_start=seed_start, max_steps=max_steps,
+                      frames_after_success=frames_after_success, limit=limit, bar=bar)
         t0 = time.perf_counter()
         dataset.finalize()
         summary.write_s += time.perf_counter() - t0
@@ -292,6 +266,109 @@ def record_metaworld_dataset(
         bar.close()
         env.close()
     return summary
+
+
+def _record_seeds(env: MetaworldEnv, dataset: LeRobotDataset, summary: RecordSummary, *, n_episodes: int,
+                  seed_start: int, max_steps: int, frames_after_success: int, limit: int, bar) -> None:
+    """Screen seeds from `seed_start` on and record the expert's successful ones until `n_episodes` are kept."""
+    task = summary.task
+    with warnings.catch_warnings():
+        # every expert warns "Constant(s) may be too high. Environments clip response to [-1, 1]"
+        warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
+        seed = seed_start
+        while summary.episodes < n_episodes:
+            if summary.attempts >= _MAX_SEEDS_PER_EPISODE * n_episodes + 10:
+                raise RuntimeError(
+                    f"{task}: the expert succeeded on only {summary.successes} of {summary.attempts} seeds "
+                    f"within max_steps={max_steps}; wanted {n_episodes} episodes"
+                )
+            summary.attempts += 1
+            t0 = time.perf_counter()
+            n_success = _steps_to_success(env, seed, max_steps)
+            summary.screen_s += time.perf_counter() - t0
+            if n_success is None:
+                summary.failed_seeds.append(seed)
+                seed += 1
+                continue
+            summary.successes += 1
+            length = _record_episode(env, dataset, seed, n_success, frames_after_success, limit, summary)
+            summary.seeds.append(seed)
+            summary.steps_to_success.append(n_success)
+            summary.episode_lengths.append(length)
+            summary.episodes += 1
+            summary.frames += length
+            bar.update(1)
+            bar.set_postfix(seed=seed, frames=summary.frames, render_s_per_frame=summary.render_s / summary.frames)
+            seed += 1
+
+
+def record_metaworld_multitask(
+    tasks: list[str],
+    root: Path,
+    *,
+    n_episodes: int,
+    seed_start: int = 0,
+    image_size: int = 128,
+    fps: int = 80,
+    frames_after_success: int = 10,
+    max_steps: int = 500,
+    repo_id: str | None = None,
+    progress: bool = True,
+    use_videos: bool = False,
+) -> list[RecordSummary]:
+    """`n_episodes` expert episodes of each of `tasks`, one task after the other, into one new LeRobotDataset.
+
+    Episode indices: task i holds episodes i*n_episodes .. (i+1)*n_episodes - 1, each frame labelled with its
+    task's description (what `lerobot-eval` puts in `observation["task"]`), so one policy trains on all of them
+    and the language says which task to do. Same conventions, checks and clean-up as `record_metaworld_dataset`;
+    `meta/advla_recording.json` holds {"tasks": [one summary per task]}.
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} already exists; LeRobotDataset.create needs a new directory")
+    if not tasks or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be a non-empty list of distinct MetaWorld tasks, got {tasks!r}")
+    if n_episodes < 1 or image_size < 1 or frames_after_success < 0:
+        raise ValueError(
+            f"n_episodes >= 1, image_size >= 1 and frames_after_success >= 0 are required; got {n_episodes}, "
+            f"{image_size}, {frames_after_success}"
+        )
+    envs = [_make_recording_env(t) for t in tasks]
+    dataset: LeRobotDataset | None = None
+    summaries: list[RecordSummary] = []
+    bar = tqdm(total=n_episodes * len(tasks), desc="record " + ",".join(tasks), unit="ep", disable=not progress)
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id or "local/metaworld_multitask", fps=fps, features=dataset_features(image_size, use_videos),
+            root=root, robot_type="sawyer", use_videos=use_videos, video_backend="pyav",
+        )
+        for task, env in zip(tasks, envs, strict=True):
+            limit = env._env.max_path_length
+            if not 1 <= max_steps <= limit:
+                raise ValueError(f"max_steps must be in [1, {limit}], got {max_steps}")
+            start = time.perf_counter()
+            summary = RecordSummary(task=task, task_description=env.task_description, repo_id=dataset.repo_id,
+                                    root=str(root), fps=fps, image_size=image_size, episodes=0, frames=0,
+                                    successes=0, attempts=0)
+            _record_seeds(env, dataset, summary, n_episodes=n_episodes, seed_start=seed_start, max_steps=max_steps,
+                          frames_after_success=frames_after_success, limit=limit, bar=bar)
+            summary.wall_s = time.perf_counter() - start
+            summaries.append(summary)
+        dataset.finalize()
+        (root / SUMMARY_FILE).write_text(json.dumps({"tasks": [x.to_dict() for x in summaries]}, indent=2))
+    except BaseException:
+        if dataset is not None:
+            with contextlib.suppress(Exception):
+                dataset.finalize()
+        shutil.rmtree(root, ignore_errors=True)
+        raise
+    finally:
+        bar.close()
+        for env in envs:
+            env.close()
+    return summaries
 
 
 def _record_episode(

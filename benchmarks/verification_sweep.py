@@ -1,0 +1,514 @@
+"""Does verification pay, and from which training budget on? A multi-task budget sweep, offline, on the CPU.
+
+    python benchmarks/verification_sweep.py all --out outputs/verification_sweep        # record, train, measure
+    python benchmarks/verification_sweep.py heldout --out outputs/verification_sweep   # one stage again
+
+One recipe (the demo's: `tiny` backbone, chunk 20, 10 executed steps, batch 8, lr 3e-4) trained once with
+`lerobot-train` on four MetaWorld v3 tasks in one policy, with their language instructions:
+
+- `faucet-open-v3` ("Rotate the faucet counter-clockwise") and `faucet-close-v3` ("Rotate the faucet clockwise"):
+  the same scene, the same start; only the instruction says which way to turn (a drafter that ignores or
+  confuses the language drafts the wrong direction);
+- `coffee-button-v3` and `handle-press-v3`: two short tasks in other scenes.
+
+Scripted experts succeed on 10/10 seeds of each (screened), `EPISODES` recorded per task; the last `HELD_OUT`
+episodes of each task are never trained on. Checkpoints every `--save-freq` steps give the training budgets.
+
+Stages (each writes into --out; `all` runs them in order, skipping what exists):
+- `record`: the multi-task LeRobotDataset (`record_metaworld_multitask`);
+- `train`: `lerobot-train`, checkpoints at every budget;
+- `heldout`: per budget, on held-out frames, the same M drafts scored by every scoring/selection rule
+  (`heldout_rules` below): paired chosen - random MSE with a 95% CI, oracle gap, rank correlation of each score
+  with draft error, distinct texts, draft spread; what the score tracks instead (magnitude, text length,
+  smoothness); per-dimension contributions; the AR decode as a reference;
+- `sim`: per budget, MetaWorld success of every mode on the same paired seeds (LeRobot's `eval_policy`, see
+  `sim_success.py`), Wilson CIs and paired differences;
+- `report`: JSON + markdown + one PNG (success vs steps per mode; verifier gain vs steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla)
+
+logger = logging.getLogger("verification_sweep")
+TASKS = ("faucet-open-v3", "faucet-close-v3", "coffee-button-v3", "handle-press-v3")
+EPISODES = 18  # recorded per task
+HELD_OUT = 2  # the last episodes of each task, never trained on
+REPO_ID = "local/metaworld_multitask"
+STEPS, SAVE_FREQ = 3600, 300
+DEFAULT_BUDGETS = (300, 600, 1200, 2400, 3600)
+
+
+def episode_split(n_tasks: int = len(TASKS), per_task: int = EPISODES, held_out: int = HELD_OUT):
+    """(train, held-out) episode indices: task i holds episodes i*per_task .. (i+1)*per_task - 1."""
+    train, held = [], []
+    for i in range(n_tasks):
+        eps = list(range(i * per_task, (i + 1) * per_task))
+        train += eps[: per_task - held_out]
+        held += eps[per_task - held_out :]
+    return train, held
+
+
+def checkpoint_dir(out: Path, step: int) -> Path:
+    return out / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
+
+
+# ---- record and train ----------------------------------------------------------------------------------------
+
+
+def stage_record(out: Path) -> None:
+    from lerobot_policy_advla.demo.metaworld_data import record_metaworld_multitask
+
+    root = out / "dataset"
+    if root.exists():
+        print(f"record: {root} exists, kept")
+        return
+    t0 = time.perf_counter()
+    summaries = record_metaworld_multitask(list(TASKS), root, n_episodes=EPISODES, repo_id=REPO_ID)
+    print(f"record: {sum(s.frames for s in summaries)} frames in {time.perf_counter() - t0:.0f} s")
+
+
+def train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_FREQ) -> list[str]:
+    """The demo's recipe (`advla-demo`'s `train_command`) on the multi-task data, checkpoints every save_freq."""
+    from lerobot_policy_advla.demo.cli import DemoPlan, train_command as demo_train_command
+
+    train, _ = episode_split()
+    return demo_train_command(DemoPlan(steps=steps), out / "dataset", REPO_ID, out / "train", episodes=train,
+                              save_freq=save_freq)
+
+
+def stage_train(out: Path, steps: int, save_freq: int) -> None:
+    import subprocess
+
+    if checkpoint_dir(out, steps).exists():
+        print(f"train: {checkpoint_dir(out, steps)} exists, kept")
+        return
+    cmd = train_command(out, steps, save_freq)
+    (out / "train_command.txt").write_text(" ".join(cmd) + "\n")
+    t0 = time.perf_counter()
+    with open(out / "train.log", "wb") as log:
+        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
+                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false"})
+    print(f"train: {steps} steps in {time.perf_counter() - t0:.0f} s")
+
+
+# ---- held-out frames: the same drafts under every scoring rule ---------------------------------------------
+
+
+def load_heldout_batches(out: Path, chunk_size: int, max_frames: int, batch_size: int) -> tuple[list[dict], list]:
+    """Raw batches of frames spread evenly over the held-out episodes, with their episode index."""
+    from verifier import load_frames
+
+    _, held = episode_split()
+    batches = load_frames(REPO_ID, out / "dataset", held, chunk_size, max_frames, batch_size)
+    return batches
+
+
+def token_number_index(tokenizer, texts: list[str], T: int) -> np.ndarray:
+    """For each token of each text, the index of the number (DCT coefficient k*A + d) its first character
+    belongs to; separators belong to the number before them, the end marker is -1. (N, T), padding -1."""
+    enc = tokenizer(texts, add_special_tokens=False, return_offsets_mapping=True)
+    out = np.full((len(texts), T), -1, dtype=np.int64)
+    for i, (text, offsets) in enumerate(zip(texts, enc["offset_mapping"], strict=True)):
+        char_number = np.cumsum([c == " " for c in text]) - np.array([c == " " for c in text])
+        for j, (start, _end) in enumerate(offsets[:T]):
+            out[i, j] = -1 if text[start] == "|" else int(char_number[start])
+    return out
+
+
+@torch.no_grad()
+def measure_checkpoint(checkpoint: Path, out: Path, args) -> dict[str, np.ndarray]:
+    """Per frame: M drafts, their errors, per-token log-probs (full vocabulary and grammar-only), the AR decode."""
+    from verifier import chunk_error, hold, load_policy
+
+    policy, pre = load_policy(checkpoint, "cpu")
+    model = policy.model
+    cfg = policy.config
+    batches = load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
+    gen = torch.Generator().manual_seed(args.seed)
+    M, H = args.num_drafts, cfg.chunk_size
+    rec: dict[str, list] = {k: [] for k in ("drafts", "target", "is_pad", "errors", "lp_full", "lp_grammar", "tok_mask",
+                                            "tok_number", "ar_actions", "ar_valid", "ar_error", "ar_lp_full",
+                                            "task", "episode", "text_len")}
+    tasks = sorted({t for b in batches for t in b["task"]})
+    for raw in batches:
+        batch = pre(dict(raw))
+        images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+        target, is_pad = batch["action"], batch["action_is_pad"]
+        B, _, A = target.shape
+        prefix = model.prefill(images, ids, mask)
+        drafts = model.draft(prefix, M, noise=torch.randn(B, M, H, A, generator=gen))  # (B, M, H, A)
+        texts = model.codec.encode(drafts.reshape(B * M, H, A).float())
+        old_cap = model.config.max_action_tokens
+        model.config.max_action_tokens = 4096  # score every draft, even a long one (counted in text_len)
+        tok, tmask = model.tokenize_action_text(texts, target.device)
+        model.config.max_action_tokens = old_cap
+        lp_full = model.action_token_logprobs(prefix, tok, tmask)
+        lp_gram = model.action_token_logprobs(prefix, tok, tmask, grammar_only=True)
+        ar = model.decode_ar(prefix, noise=torch.randn(B, 1, H, A, generator=gen))
+        ar_tok, ar_mask = model.tokenize_action_text([t if v else "|" for t, v in zip(ar.texts, ar.valid.tolist(),
+                                                                                      strict=True)], target.device)
+        ar_lp = sequence_scores_np(model.action_token_logprobs(prefix, ar_tok, ar_mask), ar_mask)
+        T = tok.shape[1]
+        pad_T = args.max_tokens
+        rec["drafts"].append(drafts.numpy())
+        rec["target"].append(hold(target, is_pad).numpy())
+        rec["is_pad"].append(is_pad.numpy())
+        rec["errors"].append(chunk_error(drafts, target, is_pad).numpy())
+        for key, val in (("lp_full", lp_full), ("lp_grammar", lp_gram), ("tok_mask", tmask.float())):
+            rec[key].append(_pad_T(val.reshape(B, M, T).numpy(), pad_T))
+        rec["tok_number"].append(_pad_T(token_number_index(model.tokenizer, texts, T).reshape(B, M, T), pad_T, -1))
+        rec["text_len"].append(tmask.sum(1).reshape(B, M).numpy())
+        rec["ar_actions"].append(ar.actions.numpy())
+        rec["ar_valid"].append(ar.valid.numpy())
+        rec["ar_error"].append(chunk_error(ar.actions[:, None], target, is_pad)[:, 0].numpy())
+        rec["ar_lp_full"].append(ar_lp)
+        rec["task"].append(np.array([tasks.index(t) for t in raw["task"]]))
+        rec["episode"].append(raw["episode_index"].numpy())
+    arrays = {k: np.concatenate(v) for k, v in rec.items()}
+    arrays["task_names"] = np.array(tasks)
+    return arrays
+
+
+def sequence_scores_np(lp: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+    from lerobot_policy_advla.verifier import sequence_scores
+
+    return sequence_scores(lp, mask).numpy()
+
+
+def _pad_T(x: np.ndarray, T: int, fill: float = 0.0) -> np.ndarray:
+    if x.shape[-1] > T:
+        raise ValueError(f"an action text has {x.shape[-1]} tokens, more than --max-tokens={T}")
+    return np.concatenate([x, np.full((*x.shape[:-1], T - x.shape[-1]), fill, dtype=x.dtype)], axis=-1)
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Mean over frames of the rank correlation of x (N, M) with y (N, M); frames where either is constant skip."""
+    from scipy.stats import spearmanr
+
+    vals = [spearmanr(a, b).statistic for a, b in zip(x, y, strict=True)
+            if np.ptp(a[np.isfinite(a)]) > 0 and np.ptp(b) > 0 and np.isfinite(a).all()]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _masked_sum(lp: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return (lp * mask).sum(-1)
+
+
+def consensus(drafts: np.ndarray) -> np.ndarray:
+    """Minus each draft's mean squared distance to the other drafts of its frame: (N, M, H, A) -> (N, M)."""
+    N, M = drafts.shape[:2]
+    flat = drafts.reshape(N, M, -1)
+    d2 = ((flat[:, :, None] - flat[:, None]) ** 2).mean(-1)  # (N, M, M)
+    return -d2.sum(-1) / max(M - 1, 1)
+
+
+def _zscore(x: np.ndarray) -> np.ndarray:
+    sd = x.std(1, keepdims=True)
+    return (x - x.mean(1, keepdims=True)) / np.where(sd > 0, sd, 1.0)
+
+
+def rule_scores(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Every candidate score of the same M drafts, (N, M), higher = chosen. VLM-free rules are marked."""
+    mask = a["tok_mask"]
+    count = mask.sum(-1).clip(min=1)
+    numbers = (a["tok_number"].max(-1) + 2).clip(min=1)  # numbers + the end marker
+    s = {
+        "mean (paper)": _masked_sum(a["lp_full"], mask) / count,
+        "sum": _masked_sum(a["lp_full"], mask),
+        "grammar_mean": _masked_sum(a["lp_grammar"], mask) / count,
+        "grammar_sum": _masked_sum(a["lp_grammar"], mask),
+        "per_number_mean": _masked_sum(a["lp_full"], mask) / numbers,
+    }
+    cons = consensus(a["drafts"])
+    s["consensus (no VLM)"] = cons
+    top = s["mean (paper)"] >= np.median(s["mean (paper)"], axis=1, keepdims=True)
+    s["mean top-half, then consensus"] = np.where(top, cons, -np.inf)
+    s["z(mean) + z(consensus)"] = _zscore(s["mean (paper)"]) + _zscore(cons)
+    s["z(sum) + z(consensus)"] = _zscore(s["sum"]) + _zscore(cons)
+    valid = a["ar_valid"][:, None]
+    ar_dist = -((a["drafts"] - a["ar_actions"][:, None]) ** 2).mean((2, 3))
+    s["nearest AR decode (reference)"] = np.where(valid, ar_dist, cons)
+    return s
+
+
+def cluster_ci(values: np.ndarray, clusters: np.ndarray, n_boot: int = 2000, seed: int = 0) -> list[float]:
+    """95% bootstrap interval of the mean, resampling whole clusters (episodes: their frames are correlated)."""
+    rng = np.random.default_rng(seed)
+    ids = np.unique(clusters)
+    groups = [values[clusters == c] for c in ids]
+    means = []
+    for _ in range(n_boot):
+        pick = rng.integers(0, len(ids), len(ids))
+        means.append(np.concatenate([groups[i] for i in pick]).mean())
+    return [float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))]
+
+
+def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
+    errors = a["errors"]  # (N, M)
+    N, M = errors.shape
+    expected_random = errors.mean(1)
+    oracle = errors.min(1)
+    rows = {}
+    for name, score in rule_scores(a).items():
+        chosen = errors[np.arange(N), np.argmax(score, axis=1)]
+        d = chosen - expected_random
+        lo, hi = common.bootstrap_ci(d)
+        rows[name] = {
+            "mse": float(chosen.mean()),
+            "minus_random": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": cluster_ci(d, a["episode"]),
+            "beats_random_rate": float((d < 0).mean()),
+            "share_of_oracle_gap": float(-d.mean() / max((expected_random - oracle).mean(), 1e-12)),
+            "rank_corr_with_error": -_spearman(score, errors),  # > 0: a higher score goes with a lower error
+        }
+    mean_score = rows and rule_scores(a)["mean (paper)"]
+    flat = a["drafts"].reshape(N, M, -1)
+    magnitude = np.abs(flat).mean(-1)
+    smooth = (np.diff(a["drafts"], n=2, axis=2) ** 2).mean((2, 3))
+    drivers = {f: {"score_mean": _spearman(mean_score, v), "error": _spearman(v, errors)}
+               for f, v in (("magnitude", magnitude), ("text_length", a["text_len"].astype(float)),
+                            ("roughness", smooth))}
+    texts_distinct = [len({tuple(np.round(r.reshape(-1), 6)) for r in fr}) for fr in a["drafts"]]
+    spread = -consensus(a["drafts"]).mean(1) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
+    ar_valid = a["ar_valid"].astype(bool)
+    return {
+        "frames": N, "episodes": int(np.unique(a["episode"]).size), "num_drafts": M,
+        "mse": {"expected_random (= diffusion, one draft)": float(expected_random.mean()),
+                "oracle": float(oracle.mean()), "mean_of_drafts": float(((a["drafts"].mean(1) - a["target"]) ** 2).mean()),
+                "ar_decode (valid frames)": float(a["ar_error"][ar_valid].mean()) if ar_valid.any() else None,
+                "ar_valid_rate": float(ar_valid.mean())},
+        "rules": rows,
+        "score_drivers_rank_corr": drivers,
+        "distinct_drafts_mean": float(np.mean(texts_distinct)),
+        "draft_spread_mean": float(spread.mean()), "oracle_gap_mean": float((expected_random - oracle).mean()),
+        "dimension_share_of_score_variance": dimension_shares(a),
+        "per_task": per_task_mse(a),
+    }
+
+
+def dimension_shares(a: dict[str, np.ndarray]) -> list[float]:
+    """Which action dimension's tokens make the drafts' (sum) scores differ: share of the across-draft variance
+    of each dimension's log-prob total (numbers k*A + d belong to dimension d; separators to their number)."""
+    A = a["drafts"].shape[-1]
+    num = a["tok_number"]
+    lp = a["lp_full"] * a["tok_mask"]
+    per_dim = np.stack([(lp * ((num >= 0) & (num % A == d))).sum(-1) for d in range(A)], -1)  # (N, M, A)
+    var = per_dim.var(1).mean(0)  # (A,)
+    return [float(v / max(var.sum(), 1e-12)) for v in var]
+
+
+def per_task_mse(a: dict[str, np.ndarray]) -> dict:
+    out = {}
+    paper = rule_scores(a)["mean (paper)"]
+    for i, name in enumerate(a["task_names"].tolist()):
+        sel = a["task"] == i
+        e = a["errors"][sel]
+        out[name] = {"frames": int(sel.sum()), "random": float(e.mean()),
+                     "mean (paper)": float(e[np.arange(e.shape[0]), paper[sel].argmax(1)].mean()),
+                     "oracle": float(e.min(1).mean())}
+    return out
+
+
+def stage_heldout(out: Path, args) -> dict:
+    """Held-out statistics per budget; raw per-frame arrays in <out>/heldout/<step>.npz (re-summarize freely)."""
+    results = {}
+    (out / "heldout").mkdir(exist_ok=True)
+    for step in args.budgets:
+        path = out / "heldout" / f"{step:06d}.npz"
+        if not path.exists():
+            t0 = time.perf_counter()
+            arrays = measure_checkpoint(checkpoint_dir(out, step), out, args)
+            np.savez_compressed(path, **arrays)
+            print(f"heldout {step}: {arrays['errors'].shape[0]} frames in {time.perf_counter() - t0:.0f} s", flush=True)
+        arrays = dict(np.load(path))
+        results[step] = summarize_heldout(arrays)
+    return results
+
+
+# ---- simulation ----------------------------------------------------------------------------------------------
+
+
+def stage_sim(out: Path, args) -> dict:
+    """Success of every mode per budget on the same (task, seed) episodes: `sim_success.run` per checkpoint."""
+    import sim_success
+
+    results = {}
+    (out / "sim").mkdir(exist_ok=True)
+    for step in args.sim_budgets:
+        path = out / "sim" / f"{step:06d}.json"
+        if not path.exists():
+            sim_args = sim_success.parse_args([
+                "--checkpoint", str(checkpoint_dir(out, step)), "--tasks", ",".join(TASKS),
+                "--modes", ",".join(args.modes), "--episodes", str(args.sim_episodes),
+                "--start-seed", str(args.sim_start_seed), "--max-steps", str(args.sim_max_steps),
+                "--renderer", "fast"])
+            t0 = time.perf_counter()
+            res = sim_success.run(sim_args)
+            common.write_json(path, res)
+            print(f"sim {step}: {time.perf_counter() - t0:.0f} s "
+                  + ", ".join(f"{m} {r['successes']}/{r['episodes']}" for m, r in res["modes"].items()), flush=True)
+        results[step] = json.loads(path.read_text())
+    return results
+
+
+# ---- report --------------------------------------------------------------------------------------------------
+
+
+def render_markdown(result: dict) -> str:
+    lines = [
+        "# Verification sweep: does draft-and-verify pay, and from which budget on?",
+        "",
+        f"Command: `{result['command']}`",
+        "",
+        f"Machine: {common.machine_line(result['machine'])}.",
+        "",
+        f"Recipe: `{result['train_command']}`",
+        "",
+        f"Tasks: {', '.join(TASKS)}; {EPISODES} expert episodes each, the last {HELD_OUT} of each held out.",
+        "",
+        "## Held-out frames: the same M drafts under every rule",
+        "",
+        "MSE to the recorded chunk in normalized action units. `minus random` = chosen - expected error of a "
+        "uniformly random draft (the mean over the M drafts; a one-draft `diffusion` chunk has the same "
+        "expectation), per frame, with 95% bootstrap intervals over frames and over whole episodes. `rank corr` = "
+        "mean per-frame Spearman correlation between the rule's score and -error (> 0: the score tracks accuracy).",
+        "",
+    ]
+    for step, h in result["heldout"].items():
+        m = h["mse"]
+        lines += [f"### {step} steps ({h['frames']} frames of {h['episodes']} episodes, M = {h['num_drafts']})", "",
+                  f"random {m['expected_random (= diffusion, one draft)']:.5f}, oracle {m['oracle']:.5f}, mean of "
+                  f"drafts {m['mean_of_drafts']:.5f}, AR decode {_fmt(m['ar_decode (valid frames)'])} "
+                  f"(valid {100 * m['ar_valid_rate']:.0f}% of frames); distinct drafts {h['distinct_drafts_mean']:.1f}"
+                  f"/{h['num_drafts']}; spread {h['draft_spread_mean']:.5f}, oracle gap {h['oracle_gap_mean']:.5f}.",
+                  "",
+                  common.markdown_table(
+                      ["rule", "MSE", "minus random", "95% CI frames", "95% CI episodes", "beats random",
+                       "share of oracle gap", "rank corr"],
+                      [[name, f"{r['mse']:.5f}", f"{r['minus_random']:+.5f}", _ci(r["ci95_frames"]),
+                        _ci(r["ci95_episodes"]), f"{100 * r['beats_random_rate']:.0f}%",
+                        f"{100 * r['share_of_oracle_gap']:.0f}%", f"{r['rank_corr_with_error']:+.2f}"]
+                       for name, r in h["rules"].items()]),
+                  "",
+                  "What the paper's score tracks (rank correlation with the score / with the error): " + "; ".join(
+                      f"{k} {v['score_mean']:+.2f} / {v['error']:+.2f}" for k, v in h["score_drivers_rank_corr"].items())
+                  + ". Share of the across-draft score variance per action dimension: "
+                  + ", ".join(f"{100 * x:.0f}%" for x in h["dimension_share_of_score_variance"]) + ".", ""]
+    if result.get("sim"):
+        lines += ["## Simulation, same weights, same (task, seed) episodes", ""]
+        rows = []
+        for step, s in result["sim"].items():
+            for mode, r in s["modes"].items():
+                rows.append([step, mode, f"{100 * r['success_rate']:.0f}%", _ci([100 * x for x in r["ci95"]], 0),
+                             f"{r['successes']}/{r['episodes']}"])
+        lines += [common.markdown_table(["steps", "mode", "success", "95% CI (Wilson)", "successes"], rows), ""]
+        drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
+                 for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
+        lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+    return "\n".join(lines)
+
+
+def _fmt(x) -> str:
+    return "n/a" if x is None else f"{x:.5f}"
+
+
+def _ci(ci, digits: int = 5) -> str:
+    return f"[{ci[0]:+.{digits}f}, {ci[1]:+.{digits}f}]"
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    if result.get("sim"):
+        steps = sorted(result["sim"], key=int)
+        for mode in result["sim"][steps[0]]["modes"]:
+            rates = [100 * result["sim"][s]["modes"][mode]["success_rate"] for s in steps]
+            lo = [100 * result["sim"][s]["modes"][mode]["ci95"][0] for s in steps]
+            hi = [100 * result["sim"][s]["modes"][mode]["ci95"][1] for s in steps]
+            x = [int(s) for s in steps]
+            axes[0].plot(x, rates, marker="o", label=mode)
+            axes[0].fill_between(x, lo, hi, alpha=0.1)
+        axes[0].set(xlabel="training steps", ylabel="success %", title="MetaWorld success (Wilson 95% CI)")
+        axes[0].legend()
+    steps = sorted(result["heldout"], key=int)
+    x = [int(s) for s in steps]
+    for name in result["heldout"][steps[0]]["rules"]:
+        y = [result["heldout"][s]["rules"][name]["minus_random"] for s in steps]
+        lo = [result["heldout"][s]["rules"][name]["ci95_episodes"][0] for s in steps]
+        hi = [result["heldout"][s]["rules"][name]["ci95_episodes"][1] for s in steps]
+        axes[1].errorbar(x, y, yerr=[np.subtract(y, lo), np.subtract(hi, y)], marker="o", capsize=2, label=name)
+    axes[1].axhline(0, color="k", lw=0.8)
+    axes[1].set(xscale="log", xlabel="training steps", ylabel="chosen - random MSE (< 0: selection helps)",
+                title="verifier gain on held-out frames (episode CI)")
+    axes[1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["record", "train", "heldout", "sim", "report", "all"])
+    p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
+    p.add_argument("--steps", type=int, default=STEPS)
+    p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
+    p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(DEFAULT_BUDGETS))
+    p.add_argument("--num-drafts", type=int, default=8)
+    p.add_argument("--max-frames", type=int, default=192)
+    p.add_argument("--max-tokens", type=int, default=512, help="per-token arrays are padded to this length")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sim-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[600, 1200, 3600])
+    p.add_argument("--modes", type=lambda s: s.split(","), default=["adv", "diffusion", "ar"])
+    p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across modes)")
+    p.add_argument("--sim-start-seed", type=int, default=1000)
+    p.add_argument("--sim-max-steps", type=int, default=150)
+    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verification_sweep")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    args = parse_args(argv)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    if args.stage in ("record", "all"):
+        stage_record(out)
+    if args.stage in ("train", "all"):
+        stage_train(out, args.steps, args.save_freq)
+    if args.stage in ("heldout", "sim", "report", "all"):
+        info = common.machine_info("cpu")
+        result = {"benchmark": "verification_sweep", "command": " ".join(["python", *sys.argv]), "machine": info,
+                  "train_command": (out / "train_command.txt").read_text().strip()
+                  if (out / "train_command.txt").exists() else " ".join(train_command(out)),
+                  "heldout": stage_heldout(out, args)}
+        if args.stage in ("sim", "report", "all"):
+            result["sim"] = stage_sim(out, args) if args.stage != "report" or (out / "sim").exists() else {}
+        common.finish_machine_info(info)
+        result = json.loads(json.dumps(result, default=str))
+        common.write_outputs(args.results, result, render_markdown(result))
+        plot(result, args.results.with_suffix(".png"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

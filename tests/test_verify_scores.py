@@ -1,0 +1,147 @@
+"""`verify_score` variants of the verify pass: each equals its naive, uncached definition, and the variants differ.
+
+The test model's LM head is scaled up (x 8) so that token distributions are far from uniform: a wrong softmax
+domain or a wrong reduction changes scores by nats, against a tolerance of 1e-4.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import ACTION_DIM, raw_batch, tiny_config
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+from lerobot_policy_advla import make_advla_pre_post_processors
+from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+from lerobot_policy_advla.verifier import sequence_scores
+
+ATOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def sharp():
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = ADVLAPolicy(cfg).eval()
+    with torch.no_grad():
+        policy.model.backbone.vlm.lm_head.weight.mul_(8.0)  # peaked next-token distributions
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(2, cfg.chunk_size, seed=1))
+    model = policy.model
+    images = policy._images(batch)
+    prefix = model.prefill(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+    noise = torch.randn(2, 3, cfg.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(3))
+    drafts = model.draft(prefix, 3, noise=noise) * 0.5  # (2, 3, H, A): short, distinct texts
+    return policy, batch, images, prefix, drafts
+
+
+def _naive_logprobs(model, images, ids, mask, act_ids, n, M, columns=None):
+    """Token log-probs of text n from one uncached forward of [prefix][text n]; softmax over `columns` if given."""
+    b = n // M
+    pre_emb, pre_mask = model.embed_prefix([x[b : b + 1] for x in images], ids[b : b + 1], mask[b : b + 1])
+    emb = torch.cat([pre_emb, model.backbone.embed_tokens(act_ids[n : n + 1])], dim=1)
+    full = torch.cat([pre_mask, torch.ones_like(act_ids[n : n + 1], dtype=torch.bool)], dim=1)
+    hidden, _ = model.backbone.run_lm(emb, full.long(), model.positions(full))
+    logits = model.backbone.vlm.lm_head(hidden[:, pre_emb.shape[1] - 1 : -1]).float()  # (1, T, V)
+    targets = act_ids[n : n + 1]
+    if columns is not None:
+        logits = logits[..., columns]
+        targets = torch.tensor([[columns.tolist().index(int(t)) for t in targets[0]]])
+    return torch.log_softmax(logits, -1).gather(-1, targets[..., None]).squeeze(-1)[0]  # (T,)
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("score", ["mean", "sum", "grammar_mean"])
+def test_verify_score_equals_its_uncached_definition(sharp, score):
+    policy, batch, images, prefix, drafts = sharp
+    model = policy.model
+    model.config.verify_score = score
+    try:
+        cached = model.verify(prefix, drafts).flatten()  # (B*M,)
+    finally:
+        model.config.verify_score = "mean"
+    B, M = drafts.shape[:2]
+    texts = model.codec.encode(drafts.reshape(B * M, *drafts.shape[2:]))
+    ids, mask = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    columns = model.grammar_token_ids("cpu") if score == "grammar_mean" else None
+    naive, full_vocab = [], []
+    for n, text in enumerate(texts):
+        act = torch.tensor([model.tokenizer(text, add_special_tokens=False)["input_ids"]])
+        lp = _naive_logprobs(model, images, ids, mask, act.expand(B * M, -1), n, M, columns)
+        naive.append(lp.sum() if score == "sum" else lp.mean())
+        full_vocab.append(_naive_logprobs(model, images, ids, mask, act.expand(B * M, -1), n, M).mean())
+    naive, full_vocab = torch.stack(naive), torch.stack(full_vocab)
+    torch.testing.assert_close(cached, naive, atol=ATOL, rtol=0)
+    if score != "mean":
+        # the variant is not the paper's score under another name: it differs by far more than the tolerance
+        gap = (cached - full_vocab).abs().min()
+        assert gap > 100 * ATOL, f"{score} equals the full-vocabulary mean to {gap:.2e}"
+
+
+def test_sequence_scores_sum_and_mean_and_empty_rows():
+    lp = torch.tensor([[-1.0, -2.0, -3.0], [-0.5, -9.0, -9.0], [-1.0, -1.0, -1.0]])
+    mask = torch.tensor([[True, True, True], [True, False, False], [False, False, False]])
+    torch.testing.assert_close(sequence_scores(lp, mask), torch.tensor([-2.0, -0.5, float("-inf")]))
+    torch.testing.assert_close(sequence_scores(lp, mask, reduction="sum"), torch.tensor([-6.0, -0.5, float("-inf")]))
+    with pytest.raises(ValueError, match="reduction must be"):
+        sequence_scores(lp, mask, reduction="max")
+
+
+def test_bad_verify_score_is_rejected_with_the_field_name():
+    with pytest.raises(ValueError, match="verify_score"):
+        tiny_config(verify_score="median")
+
+
+# ---- adaptive M ------------------------------------------------------------------------------------------------
+
+
+def _adaptive_out(policy, batch, noise, m0, threshold):
+    model = policy.model
+    model.config.adaptive_drafts, model.config.draft_agreement = m0, threshold
+    try:
+        images, ids, mask = policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        return model.sample_actions(images, ids, mask, mode="adv", num_drafts=noise.shape[1], noise=noise)
+    finally:
+        model.config.adaptive_drafts, model.config.draft_agreement = 0, 1e-3
+
+
+@torch.no_grad()
+def test_adaptive_drafting_equals_fixed_m_where_drafts_disagree_and_stops_where_they_agree(sharp):
+    policy, batch = sharp[0], sharp[1]
+    cfg = policy.config
+    noise = torch.randn(2, 6, cfg.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(5))
+    noise[1] = noise[1, :1] + 1e-3 * noise[1]  # sample 1: six nearly equal noises -> drafts that agree
+    fixed = _adaptive_out(policy, batch, noise, 0, 0.0)
+    spread = [float(x) for x in __import__("lerobot_policy_advla.verifier", fromlist=["x"]).draft_spread(
+        fixed.drafts[:, :2])]
+    assert spread[1] < 1e-3 * spread[0], spread  # the set-up really gives one agreeing, one disagreeing sample
+    threshold = (spread[0] * spread[1]) ** 0.5
+    adaptive = _adaptive_out(policy, batch, noise, 2, threshold)
+    assert adaptive.num_drafted.tolist() == [6, 2] and adaptive.agreed.tolist() == [False, True]
+    # sample 0: the same six drafts, scores and choice as fixed M (the rest drafted from noise[:, 2:])
+    torch.testing.assert_close(adaptive.drafts[0], fixed.drafts[0], atol=0, rtol=0)
+    torch.testing.assert_close(adaptive.scores[0], fixed.scores[0], atol=0, rtol=0)
+    torch.testing.assert_close(adaptive.actions[0], fixed.actions[0], atol=0, rtol=0)
+    # sample 1: its first draft, unverified
+    torch.testing.assert_close(adaptive.actions[1], fixed.drafts[1, 0], atol=0, rtol=0)
+    # mutation: drafting the rest from the first noises again (a slicing bug) changes sample 0's drafts
+    shifted = noise.clone()
+    shifted[:, 2:4] = noise[:, :2]
+    wrong = _adaptive_out(policy, batch, shifted, 2, threshold)
+    assert (wrong.drafts[0] - fixed.drafts[0]).abs().max() > 0.1
+
+
+@torch.no_grad()
+def test_adaptive_drafting_all_agree_skips_verification(sharp):
+    policy, batch = sharp[0], sharp[1]
+    noise = torch.randn(2, 4, policy.config.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(6))
+    out = _adaptive_out(policy, batch, noise, 2, float("inf"))
+    fixed = _adaptive_out(policy, batch, noise, 0, 0.0)
+    assert out.scores is None and out.num_drafted.tolist() == [2, 2]
+    torch.testing.assert_close(out.actions, fixed.drafts[:, 0], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("m0", [1, 8, 9])
+def test_adaptive_drafts_outside_two_to_num_drafts_is_rejected(m0):
+    with pytest.raises(ValueError, match="adaptive_drafts"):
+        tiny_config(adaptive_drafts=m0, num_drafts=8)
