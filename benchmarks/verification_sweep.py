@@ -51,8 +51,8 @@ TASKS = ("faucet-open-v3", "faucet-close-v3", "coffee-button-v3", "handle-press-
 EPISODES = 18  # recorded per task
 HELD_OUT = 2  # the last episodes of each task, never trained on
 REPO_ID = "local/metaworld_multitask"
-STEPS, SAVE_FREQ = 3600, 300
-DEFAULT_BUDGETS = (300, 600, 1200, 2400, 3600)
+STEPS, SAVE_FREQ = 3000, 300
+DEFAULT_BUDGETS = (300, 600, 1200, 1800, 3000)
 
 
 def episode_split(n_tasks: int = len(TASKS), per_task: int = EPISODES, held_out: int = HELD_OUT):
@@ -89,8 +89,9 @@ def train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_FREQ) -> 
     from lerobot_policy_advla.demo.cli import DemoPlan, train_command as demo_train_command
 
     train, _ = episode_split()
-    return demo_train_command(DemoPlan(steps=steps), out / "dataset", REPO_ID, out / "train", episodes=train,
-                              save_freq=save_freq)
+    # one loader process: with one torch thread for the update (see stage_train) it overlaps the image decoding
+    return demo_train_command(DemoPlan(steps=steps, num_workers=1), out / "dataset", REPO_ID, out / "train",
+                              episodes=train, save_freq=save_freq)
 
 
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
@@ -104,7 +105,7 @@ def stage_train(out: Path, steps: int, save_freq: int) -> None:
     t0 = time.perf_counter()
     with open(out / "train.log", "wb") as log:
         subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
-                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false"})
+                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"})
     print(f"train: {steps} steps in {time.perf_counter() - t0:.0f} s")
 
 
@@ -344,27 +345,121 @@ def stage_heldout(out: Path, args) -> dict:
 # ---- simulation ----------------------------------------------------------------------------------------------
 
 
-def stage_sim(out: Path, args) -> dict:
-    """Success of every mode per budget on the same (task, seed) episodes: `sim_success.run` per checkpoint."""
+VARIANTS = {  # name -> policy config overrides; every variant runs on the same weights and (task, seed) episodes
+    "adv": {"inference_mode": "adv"},
+    "diffusion": {"inference_mode": "diffusion"},
+    "ar": {"inference_mode": "ar"},
+}
+
+
+def parse_variant(text: str) -> tuple[str, dict]:
+    """`name=field:value;field:value` (values parsed as JSON when they parse, else strings) or a VARIANTS name."""
+    if "=" not in text:
+        if text not in VARIANTS:
+            raise SystemExit(f"unknown variant {text!r}: one of {sorted(VARIANTS)} or name=field:value;...")
+        return text, VARIANTS[text]
+    name, spec = text.split("=", 1)
+    overrides = {}
+    for item in filter(None, spec.split(";")):
+        key, value = item.split(":", 1)
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return name, overrides
+
+
+def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict:
+    """MetaWorld success of each variant on the same (task, seed) episodes (LeRobot's `eval_policy`)."""
     import sim_success
 
+    per_task: dict[str, dict] = {}
+    for task in TASKS:
+        env_cfg, vec_env = sim_success.make_vec_env(task, 1, "fast", args.sim_max_steps)
+        policy, *procs = sim_success.load_policy(checkpoint, env_cfg, "cpu")
+        saved = {k: getattr(policy.config, k) for o in variants.values() for k in o}
+        per_task[task] = {}
+        for name, overrides in variants.items():
+            for k, v in overrides.items():
+                setattr(policy.config, k, v)
+            counter = _ArCounter(policy)
+            res = sim_success.evaluate(policy, procs, vec_env, policy.config.inference_mode, args.sim_episodes,
+                                       args.sim_start_seed)
+            res["ar_chunks"], res["ar_fallback_chunks"] = counter.close()
+            per_task[task][name] = res
+            for k, v in saved.items():
+                setattr(policy.config, k, v)
+        vec_env.close()
+    modes, flat = {}, {}
+    for name in variants:
+        succ = [s for t in TASKS for s in per_task[t][name]["successes"]]
+        flat[name] = succ
+        lo, hi = common.wilson_interval(sum(succ), len(succ))
+        ar_chunks = sum(per_task[t][name]["ar_chunks"] for t in TASKS)
+        fallback = sum(per_task[t][name]["ar_fallback_chunks"] for t in TASKS)
+        modes[name] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
+                       "episodes": len(succ), "wall_s": sum(per_task[t][name]["wall_s"] for t in TASKS),
+                       "overrides": variants[name], "ar_chunks": ar_chunks, "ar_fallback_chunks": fallback,
+                       "ar_fallback_rate": fallback / ar_chunks if ar_chunks else None}
+    diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
+             for a in variants for b in variants if a != b and b in ("diffusion", "adv") and a != "diffusion"}
+    return {"checkpoint": str(checkpoint), "modes": modes, "paired_differences": diffs, "per_task": per_task}
+
+
+class _ArCounter:
+    """Counts `ar` chunks and those whose text was invalid (executed as a flow draft: the fallback)."""
+
+    def __init__(self, policy):
+        self.policy, self.chunks, self.fallback = policy, 0, 0
+        self._orig = policy.predict_action_chunk
+
+        def counted(*a, **kw):
+            out = self._orig(*a, **kw)
+            valid = policy.last_diagnostics.get("ar_valid")
+            if valid is not None:
+                self.chunks += len(valid)
+                self.fallback += sum(not v for v in valid)
+            return out
+
+        policy.predict_action_chunk = counted
+
+    def close(self) -> tuple[int, int]:
+        del self.policy.predict_action_chunk  # back to the class method
+        return self.chunks, self.fallback
+
+
+def stage_sim(out: Path, args) -> dict:
+    """Success of every variant per budget on the same (task, seed) episodes; one JSON per budget."""
+    variants = dict(parse_variant(v) for v in args.variants)
     results = {}
     (out / "sim").mkdir(exist_ok=True)
     for step in args.sim_budgets:
         path = out / "sim" / f"{step:06d}.json"
-        if not path.exists():
-            sim_args = sim_success.parse_args([
-                "--checkpoint", str(checkpoint_dir(out, step)), "--tasks", ",".join(TASKS),
-                "--modes", ",".join(args.modes), "--episodes", str(args.sim_episodes),
-                "--start-seed", str(args.sim_start_seed), "--max-steps", str(args.sim_max_steps),
-                "--renderer", "fast"])
+        done = json.loads(path.read_text()) if path.exists() else None
+        todo = {k: v for k, v in variants.items() if done is None or k not in done["modes"]}
+        if todo:
             t0 = time.perf_counter()
-            res = sim_success.run(sim_args)
+            res = evaluate_variants(checkpoint_dir(out, step), todo, args)
+            if done is not None:  # add new variants to an earlier run's (same episodes)
+                for key in ("modes", "paired_differences"):
+                    res[key] = {**done[key], **res[key]}
+                for task in TASKS:
+                    res["per_task"][task] = {**done["per_task"][task], **res["per_task"][task]}
+                res["paired_differences"] = _all_paired(res)
             common.write_json(path, res)
             print(f"sim {step}: {time.perf_counter() - t0:.0f} s "
                   + ", ".join(f"{m} {r['successes']}/{r['episodes']}" for m, r in res["modes"].items()), flush=True)
         results[step] = json.loads(path.read_text())
     return results
+
+
+def _all_paired(res: dict) -> dict:
+    import sim_success
+
+    names = list(res["modes"])
+    flat = {n: [s for t in TASKS for s in res["per_task"][t][n]["successes"]] for n in names}
+    return {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
+            for a in names for b in names if a != b and b in ("diffusion", "adv") and a != "diffusion"}
 
 
 # ---- report --------------------------------------------------------------------------------------------------
@@ -477,8 +572,9 @@ def parse_args(argv=None):
     p.add_argument("--max-tokens", type=int, default=512, help="per-token arrays are padded to this length")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sim-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[600, 1200, 3600])
-    p.add_argument("--modes", type=lambda s: s.split(","), default=["adv", "diffusion", "ar"])
+    p.add_argument("--sim-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[600, 1200, 3000])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS),
+                   help="VARIANTS names or name=field:value;field:value (policy config overrides)")
     p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across modes)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
