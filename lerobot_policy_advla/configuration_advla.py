@@ -21,6 +21,7 @@ ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
 ActionFrame = Literal["absolute", "chunk_relative"]
 DType = Literal["float32", "bfloat16"]
+Drafter = Literal["flow", "masked", "both"]
 
 
 def _check_choice(name: str, value: object, literal: object) -> None:
@@ -94,6 +95,19 @@ class ADVLAConfig(PreTrainedConfig):
         dtype: ``bfloat16`` makes `lerobot-train` use bf16 mixed precision (GPUs); ``float32`` otherwise.
         action_frame: ``absolute`` targets, or ``chunk_relative`` deltas w.r.t. the state at chunk start.
         rtc_config: Real-time chunking guidance for the drafts (`lerobot-rollout --inference.type=rtc`).
+
+        drafter: Who drafts the M chunks that are verified: ``flow`` (the flow-matching expert), ``masked``
+            (masked discrete diffusion over H*A bin tokens in the same VLM, `masked_diffusion.py`) or ``both``
+            (ceil(M/2) flow drafts then floor(M/2) masked drafts, pooled into one verification). ``masked`` and
+            ``both`` add the masked head and L_MDM in training; at eval a ``both``/``masked`` checkpoint may
+            switch among the three, a ``flow`` checkpoint (no masked head) only runs ``flow``.
+        mdm_num_bins: K, per-dimension uniform bins over the normalized range [-1, 1] (256 as Discrete
+            Diffusion VLA / LLaDA-VLA).
+        mdm_steps: T, parallel decoding rounds (commit schedule rho_t = cos(pi/2 (T+1-t)/(T+1)); method.md sec. 6).
+        mdm_loss_weight: mu in L = L_AR + lambda L_FM + mu L_MDM.
+        mdm_remask: None: committed tokens are final. A probability in (0, 1): committed tokens whose
+            probability falls below it compete again for commitment (secondary re-masking).
+        mdm_temperature: Sampling temperature of the masked drafts (Gumbel-max); 0 = greedy (all M identical).
     """
 
     # Input / output structure
@@ -171,6 +185,14 @@ class ADVLAConfig(PreTrainedConfig):
     # Real-time chunking
     rtc_config: RTCConfig | None = None
 
+    # Masked-diffusion drafter (issue 11; method.md section 6)
+    drafter: Drafter = "flow"
+    mdm_num_bins: int = 256
+    mdm_steps: int = 10
+    mdm_loss_weight: float = 1.0
+    mdm_remask: float | None = None
+    mdm_temperature: float = 1.0
+
     # Hub: off by default so `lerobot-train` does not demand a repo_id (LeRobot's default is True).
     push_to_hub: bool = False
 
@@ -208,6 +230,19 @@ class ADVLAConfig(PreTrainedConfig):
             _check_positive("image_size", self.image_size)
         if not self.vlm_model_name:
             raise ValueError("`vlm_model_name` must be a Hub id, a local folder or 'tiny'. Got an empty string.")
+        self._validate_masked_drafter()
+
+    def _validate_masked_drafter(self) -> None:
+        _check_choice("drafter", self.drafter, Drafter)
+        if self.mdm_num_bins < 2:
+            raise ValueError(f"`mdm_num_bins` must be >= 2. Got {self.mdm_num_bins!r}.")
+        _check_positive("mdm_steps", self.mdm_steps)
+        _check_positive("mdm_loss_weight", self.mdm_loss_weight, allow_zero=True)
+        _check_positive("mdm_temperature", self.mdm_temperature, allow_zero=True)
+        if self.mdm_remask is not None and not 0 < self.mdm_remask < 1:
+            raise ValueError(
+                f"`mdm_remask` must be None (off) or a probability threshold in (0, 1). Got {self.mdm_remask!r}."
+            )
 
     @property
     def is_tiny_backbone(self) -> bool:

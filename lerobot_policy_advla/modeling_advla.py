@@ -28,10 +28,12 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch import Tensor, nn
 
 from . import flow_matching as fm
+from . import masked_diffusion as md
 from .backbone import VLMBackbone, build_backbone, build_tokenizer
 from .configuration_advla import ADVLAConfig
 from .expert import ActionExpert, ExpertContext
 from .image_ops import resize_with_pad
+from .masked_head import MaskedActionHead
 from .textual_fast import make_codec
 from .verifier import select_drafts, sequence_scores, token_logprobs
 
@@ -40,6 +42,9 @@ logger = logging.getLogger(__name__)
 # Set while `ADVLAPolicy.from_pretrained` builds the instance: the checkpoint carries all weights, so the
 # backbone is built from its config only (no second download of the base VLM's weights).
 _BUILDING_FROM_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar("advla_from_ckpt", default=False)
+# The `drafter` a checkpoint was trained with, while `from_pretrained` builds it: a masked/both checkpoint keeps its
+# masked head (its weights are in the file) even when run with --policy.drafter=flow.
+_CHECKPOINT_DRAFTER: contextvars.ContextVar[str | None] = contextvars.ContextVar("advla_ckpt_drafter", default=None)
 
 
 def expand_cache(cache, repeats: int):
@@ -82,6 +87,19 @@ def hold_padded_steps(actions: Tensor, is_pad: Tensor | None) -> Tensor:
     return actions.gather(1, last_valid[..., None].expand_as(actions))
 
 
+def draft_split(num_drafts: int) -> tuple[int, int]:
+    """``drafter=both``: M drafts = ceil(M/2) flow drafts (first) + floor(M/2) masked drafts (after them)."""
+    return num_drafts - num_drafts // 2, num_drafts // 2
+
+
+def draft_sources(drafter: str, num_drafts: int) -> list[str]:
+    """Which drafter made each of the M drafts, in draft order ("flow" / "masked")."""
+    if drafter != "both":
+        return [drafter] * num_drafts
+    n_flow, n_masked = draft_split(num_drafts)
+    return ["flow"] * n_flow + ["masked"] * n_masked
+
+
 @dataclass
 class Prefix:
     """The cached VLM pass over [images][prompt], shared by drafting, verification and AR decoding."""
@@ -107,7 +125,8 @@ class ADVLAOutput:
 class ADVLAModel(nn.Module):
     """Backbone + flow-matching expert + codec: all of ADVLA's math (LeRobot glue lives in ADVLAPolicy)."""
 
-    def __init__(self, config: ADVLAConfig, backbone: VLMBackbone, tokenizer, action_dim: int):
+    def __init__(self, config: ADVLAConfig, backbone: VLMBackbone, tokenizer, action_dim: int, *,
+                 masked_head: bool | None = None):
         super().__init__()
         self.config = config
         self.backbone = backbone
@@ -132,6 +151,10 @@ class ADVLAModel(nn.Module):
             min_period=config.min_period,
             max_period=config.max_period,
         )
+        # the masked drafter's head: built when drafting masked, or (masked_head=True) when the checkpoint has one
+        self.mdm = None
+        if config.drafter != "flow" if masked_head is None else masked_head:
+            self.mdm = MaskedActionHead(config.mdm_num_bins, config.chunk_size * action_dim, backbone.hidden_size)
         self.rtc_processor = None
         self._grammar_vocab: list[tuple[int, str]] | None = None
         self._grammar_ids: dict[torch.device, Tensor] = {}  # grammar_vocab's ids as a tensor, per device
@@ -214,8 +237,10 @@ class ADVLAModel(nn.Module):
         *,
         noise: Tensor | None = None,
         time: Tensor | None = None,
+        mdm_mask: Tensor | None = None,
     ) -> dict[str, Tensor]:
-        """L_AR and L_FM from one VLM forward. actions (B, H, A) normalized; action_is_pad (B, H)."""
+        """L_AR and L_FM (and L_MDM, drafter masked/both) from one VLM forward. actions (B, H, A) normalized;
+        action_is_pad (B, H); mdm_mask (B, H*A) bool, True = [MASK] (None: `md.sample_train_mask`)."""
         B = actions.shape[0]
         texts = self.codec.encode(hold_padded_steps(actions, action_is_pad).detach().float().cpu())
         act_ids, act_mask = self.tokenize_action_text(texts, actions.device)  # (B, T)
@@ -223,7 +248,10 @@ class ADVLAModel(nn.Module):
         P = prefix_embeds.shape[1]
         embeds = torch.cat([prefix_embeds, self.backbone.embed_tokens(act_ids).to(prefix_embeds.dtype)], dim=1)
         mask = torch.cat([prefix_mask, act_mask], dim=1)  # (B, P+T)
-        hidden, _ = self.backbone.run_lm(embeds, mask.long(), self.positions(mask))  # (B, P+T, D)
+        if self.config.drafter == "flow":
+            hidden, _ = self.backbone.run_lm(embeds, mask.long(), self.positions(mask))  # (B, P+T, D)
+        else:  # the same forward with the masked block appended behind the text (one 4-D mask)
+            hidden, mdm_out = self.masked_block_loss(embeds, prefix_mask, act_mask, actions, action_is_pad, mdm_mask)
         # L_AR: positions P-1 .. P+T-2 predict the T action tokens (teacher forcing)
         logits = self.backbone.lm_logits(hidden[:, P - 1 : -1])  # (B, T, V)
         ce = nn.functional.cross_entropy(logits.float().transpose(1, 2), act_ids, reduction="none")  # (B, T)
@@ -242,7 +270,107 @@ class ADVLAModel(nn.Module):
         loss_fm = fm.masked_mse(v, fm.velocity_target(actions, noise), action_is_pad)
         with torch.no_grad():
             acc = ((logits.argmax(-1) == act_ids) & act_mask).sum() / act_mask.sum().clamp_min(1)
-        return {"loss_ar": loss_ar, "loss_fm": loss_fm, "ar_token_acc": acc, "action_text_len": act_mask.sum(1).float().mean()}
+        out = {"loss_ar": loss_ar, "loss_fm": loss_fm, "ar_token_acc": acc, "action_text_len": act_mask.sum(1).float().mean()}
+        return out if self.config.drafter == "flow" else {**out, **mdm_out}
+
+    # ---- masked-diffusion drafter (drafter = masked | both; math in masked_diffusion.py) ---------------------
+
+    def _require_mdm(self) -> MaskedActionHead:
+        if self.mdm is None:
+            raise ValueError(
+                f"`drafter={self.config.drafter!r}` needs the masked-diffusion head, and this model has none: it was "
+                "built (or trained) with drafter='flow'. Run it with --policy.drafter=flow, or train with "
+                "--policy.drafter=masked or --policy.drafter=both."
+            )
+        return self.mdm
+
+    def _attention_mask(self, allowed: Tensor, dtype: torch.dtype) -> Tensor:
+        cfg = getattr(getattr(self.backbone, "text_model", None), "config", None)
+        return md.to_attention_mask(allowed, getattr(cfg, "_attn_implementation", None) or "sdpa", dtype)
+
+    def masked_block_loss(self, embeds: Tensor, prefix_mask: Tensor, act_mask: Tensor, actions: Tensor,
+                          action_is_pad: Tensor | None, mdm_mask: Tensor | None) -> tuple[Tensor, dict[str, Tensor]]:
+        """One VLM forward over [prefix][action text][masked block]: hidden (B, P+T, D) and L_MDM.
+
+        embeds (B, P+T, D) and the masks are `compute_loss`'s; the block takes positions right after the prefix
+        (where decoding puts it), and `md.joint_allowed` keeps it and the text blind to each other.
+        """
+        head = self._require_mdm()
+        B, P = prefix_mask.shape
+        N = self.horizon * self.action_dim
+        targets = md.to_bins(hold_padded_steps(actions, action_is_pad), head.num_bins)  # (B, N)
+        if mdm_mask is None:
+            mdm_mask = md.sample_train_mask(B, N, device=actions.device)
+        block_ids = torch.where(mdm_mask, torch.full_like(targets, head.mask_id), targets)
+        block = head.embed(block_ids).to(embeds.dtype)  # (B, N, D)
+        allowed = md.joint_allowed(prefix_mask, act_mask, N)  # (B, 1, P+T+N, P+T+N)
+        mask = torch.cat([prefix_mask, act_mask], dim=1)
+        block_pos = prefix_mask.long().sum(-1, keepdim=True) + torch.arange(N, device=embeds.device)  # (B, N)
+        hidden, _ = self.backbone.run_lm(
+            torch.cat([embeds, block], dim=1), self._attention_mask(allowed, embeds.dtype),
+            torch.cat([self.positions(mask), block_pos], dim=1),
+        )  # (B, P+T+N, D)
+        logits = head.logits(hidden[:, -N:])  # (B, N, K)
+        valid = None if action_is_pad is None else (~action_is_pad.bool()).repeat_interleave(self.action_dim, dim=1)
+        loss = md.masked_cross_entropy(logits, targets, mdm_mask, valid)
+        with torch.no_grad():
+            hit = (logits.argmax(-1) == targets) & mdm_mask
+            acc = hit.sum() / mdm_mask.sum().clamp_min(1)
+        return hidden[:, :-N], {"loss_mdm": loss, "mdm_token_acc": acc}
+
+    def masked_block_logits(self, prefix: Prefix, tokens: Tensor, cache, repeats: int) -> Tensor:
+        """The head's logits for block `tokens` (B*M, N) over the prefix cache expanded to B*M: (B*M, N, K).
+
+        `cache` is that expanded copy; the block's K/V appended by the forward are cropped off again, so every
+        round sees exactly the P prefix positions.
+        """
+        head = self._require_mdm()
+        P = prefix.pad_mask.shape[1]
+        N = tokens.shape[1]
+        block = head.embed(tokens)
+        allowed = md.cached_block_allowed(prefix.pad_mask.repeat_interleave(repeats, 0), N)  # (B*M, 1, N, P+N)
+        pos = prefix.next_position.repeat_interleave(repeats, 0)[:, None] + torch.arange(N, device=tokens.device)
+        hidden, _ = self.backbone.run_lm(block, self._attention_mask(allowed, block.dtype), pos,
+                                         past_key_values=cache, use_cache=True)  # (B*M, N, D)
+        cache.crop(P)
+        return head.logits(hidden)
+
+    @torch.no_grad()
+    def draft_masked(self, prefix: Prefix, num_drafts: int, *, generator: torch.Generator | None = None) -> Tensor:
+        """M masked-diffusion drafts per sample, one batch of B*M blocks per round: (B, M, H, A) bin centres.
+
+        Start fully masked; each of the T = `mdm_steps` rounds predicts every position in parallel and commits
+        the most confident ones (`md.committed_counts`); all are committed after round T. Deterministic given
+        `generator` (the Gumbel noise that makes the M drafts differ comes from it).
+        """
+        head, c = self._require_mdm(), self.config
+        B, N = prefix.pad_mask.shape[0], self.horizon * self.action_dim
+        cache = expand_cache(prefix.cache, num_drafts)  # the prefix cache itself is never touched
+        tokens = torch.full((B * num_drafts, N), head.mask_id, dtype=torch.long, device=prefix.pad_mask.device)
+        committed = torch.zeros_like(tokens, dtype=torch.bool)
+        for n_commit in md.committed_counts(N, c.mdm_steps):
+            logits = self.masked_block_logits(prefix, tokens, cache, num_drafts)  # (B*M, N, K)
+            tokens, committed = md.denoise_round(
+                logits, tokens, committed, n_commit, mask_id=head.mask_id, temperature=c.mdm_temperature,
+                remask_threshold=c.mdm_remask, generator=generator,
+            )
+        actions = md.from_bins(tokens, head.num_bins, self.horizon, self.action_dim)  # (B*M, H, A)
+        return actions.reshape(B, num_drafts, self.horizon, self.action_dim)
+
+    def draft_with(self, drafter: str, prefix: Prefix, num_drafts: int, *, noise: Tensor | None = None,
+                   generator: torch.Generator | None = None, **rtc_kwargs) -> Tensor:
+        """Drafts of `drafter` (flow | masked | both), (B, M, H, A). ``both``: the first `draft_split(M)[0]`
+        drafts are flow (from noise[:, :M_flow] when given), the rest masked; RTC guides the flow drafts only."""
+        if drafter == "flow":
+            return self.draft(prefix, num_drafts, noise=noise, generator=generator, **rtc_kwargs)
+        if drafter == "masked":
+            return self.draft_masked(prefix, num_drafts, generator=generator)
+        n_flow, n_masked = draft_split(num_drafts)
+        flow = self.draft(prefix, n_flow, noise=None if noise is None else noise[:, :n_flow], generator=generator,
+                          **rtc_kwargs)
+        if n_masked == 0:
+            return flow
+        return torch.cat([flow, self.draft_masked(prefix, n_masked, generator=generator).to(flow.dtype)], dim=1)
 
     # ---- inference ----------------------------------------------------------------------------------------
 
@@ -349,7 +477,7 @@ class ADVLAModel(nn.Module):
             return self.decode_ar(prefix, noise=noise, generator=generator)
         M = 1 if mode == "diffusion" else (num_drafts or c.num_drafts)
         # 2. draft M chunks in one batch
-        drafts = self.draft(prefix, M, noise=noise, generator=generator, **rtc_kwargs)  # (B, M, H, A)
+        drafts = self.draft_with(c.drafter, prefix, M, noise=noise, generator=generator, **rtc_kwargs)  # (B, M, H, A)
         if mode == "diffusion":
             return ADVLAOutput(actions=drafts[:, 0], drafts=drafts)
         # 3-4. render and verify all drafts in one pass over the cached prefix
@@ -462,7 +590,9 @@ class ADVLAPolicy(PreTrainedPolicy):
             backbone = build_backbone(_replace(config, load_vlm_weights=False), self.tokenizer)
         else:
             backbone = build_backbone(config, self.tokenizer)
-        self.model = ADVLAModel(config, backbone, self.tokenizer, config.action_feature.shape[0])
+        saved_drafter = _CHECKPOINT_DRAFTER.get()
+        masked_head = None if saved_drafter is None else saved_drafter != "flow"
+        self.model = ADVLAModel(config, backbone, self.tokenizer, config.action_feature.shape[0], masked_head=masked_head)
         self.init_rtc_processor()
         self._set_requires_grad()
         self.last_diagnostics: dict[str, float | list] = {}
@@ -479,10 +609,16 @@ class ADVLAPolicy(PreTrainedPolicy):
                                           "proxies", "resume_download") if k in kwargs}
             saved = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
             check_checkpoint_fits(saved, config, str(pretrained_name_or_path))
+            check_drafter_override(saved, config, str(pretrained_name_or_path))
+            drafter = getattr(saved, "drafter", "flow")
+        else:
+            drafter = None  # LeRobot loads the checkpoint's own config: its drafter builds the same modules
         token = _BUILDING_FROM_CHECKPOINT.set(True)
+        drafter_token = _CHECKPOINT_DRAFTER.set(drafter)
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
         finally:
+            _CHECKPOINT_DRAFTER.reset(drafter_token)
             _BUILDING_FROM_CHECKPOINT.reset(token)
 
     def init_rtc_processor(self) -> None:
@@ -565,6 +701,8 @@ class ADVLAPolicy(PreTrainedPolicy):
             self._images(batch), ids, mask, actions, batch.get("action_is_pad"), noise=noise, time=time
         )
         loss = out["loss_ar"] + self.config.fm_loss_weight * out["loss_fm"]
+        if "loss_mdm" in out:  # drafter masked / both: L = L_AR + lambda L_FM + mu L_MDM
+            loss = loss + self.config.mdm_loss_weight * out["loss_mdm"]
         if not torch.isfinite(loss):
             raise FloatingPointError(f"Non-finite ADVLA loss: L_AR={out['loss_ar'].item()}, L_FM={out['loss_fm'].item()}.")
         logs = {"loss": loss.item(), **{k: v.item() for k, v in out.items()}}
@@ -612,6 +750,11 @@ class ADVLAPolicy(PreTrainedPolicy):
             )
         if out.valid is not None:
             d.update(ar_valid=out.valid.tolist(), ar_texts=out.texts)
+        if out.drafts is not None and self.config.drafter != "flow":
+            sources = draft_sources(self.config.drafter, out.drafts.shape[1])
+            d["drafter"] = self.config.drafter
+            if out.chosen is not None:  # which drafter made the executed draft, per sample
+                d["chosen_drafter"] = [sources[i] for i in out.chosen.tolist()]
         return d
 
     # ---- Hub and PEFT hooks (LeRobot's push_model_to_hub / wrap_with_peft call these) ----------------------
@@ -639,6 +782,17 @@ class ADVLAPolicy(PreTrainedPolicy):
                 "base policy it was trained from. Got no --policy.path. Pass --policy.path=<checkpoint>/"
                 "pretrained_model (or a Hub repo), or drop the --peft.* flags to train all weights from scratch."
             )
+
+
+def check_drafter_override(saved, runtime, checkpoint: str) -> None:
+    """A ``flow`` checkpoint has no masked head: refuse --policy.drafter=masked|both for it, saying why."""
+    trained = getattr(saved, "drafter", "flow")  # config.json written before the field existed: flow
+    if trained == "flow" and runtime.drafter != "flow":
+        raise ValueError(
+            f"--policy.drafter={runtime.drafter!r} needs the masked-diffusion head, but the checkpoint {checkpoint} "
+            "was trained with drafter='flow' and has none. Evaluate it with --policy.drafter=flow (the default), or "
+            "train a checkpoint with --policy.drafter=both (it can then run flow, masked or both)."
+        )
 
 
 def _replace(config: ADVLAConfig, **changes) -> ADVLAConfig:
