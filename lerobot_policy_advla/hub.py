@@ -87,8 +87,30 @@ def base_model_id(config: ADVLAConfig) -> str | None:
 
 
 def draft_verify_settings(config: ADVLAConfig) -> dict[str, Any]:
-    """The inference-time knobs of the checkpoint, {field: value} in `DRAFT_VERIFY_FIELDS` order."""
-    return {name: getattr(config, name) for name in DRAFT_VERIFY_FIELDS}
+    """The inference-time knobs of the checkpoint, {field: value} in `DRAFT_VERIFY_FIELDS` order, then the drafter's."""
+    return {**{name: getattr(config, name) for name in DRAFT_VERIFY_FIELDS}, **drafter_settings(config)}
+
+
+# The masked-diffusion drafter's inference-time knobs, shown in the card when the checkpoint has that drafter.
+MASKED_DRAFTER_FIELDS = ("mdm_steps", "mdm_num_bins", "mdm_temperature", "mdm_remask")
+
+
+def drafter_settings(config: ADVLAConfig) -> dict[str, Any]:
+    """`drafter` always; the masked drafter's settings only for a checkpoint that has its head (masked/both)."""
+    drafter = getattr(config, "drafter", "flow")
+    extra = {} if drafter == "flow" else {name: getattr(config, name) for name in MASKED_DRAFTER_FIELDS}
+    return {"drafter": drafter, **extra}
+
+
+def describe_drafter(config: ADVLAConfig) -> str:
+    """The card's one-line description of who drafts (and what an eval run may switch to)."""
+    return {
+        "flow": "`flow`: the flow-matching expert (no masked-diffusion head: `--policy.drafter=flow` only)",
+        "masked": "`masked`: masked discrete diffusion over action-bin tokens in the VLM (the checkpoint also has "
+                  "the flow expert: `--policy.drafter=flow|masked|both` at eval)",
+        "both": "`both`: flow-matching and masked-diffusion drafts pooled into one verification "
+                "(`--policy.drafter=flow|masked|both` at eval)",
+    }[getattr(config, "drafter", "flow")]
 
 
 def policy_cli_overrides(config: ADVLAConfig) -> list[str]:
@@ -212,6 +234,8 @@ def card_context(
         chunk_size=config.chunk_size,
         n_action_steps=config.n_action_steps,
         fm_loss_weight=config.fm_loss_weight,
+        drafter=describe_drafter(config),
+        mdm_loss_weight=None if config.drafter == "flow" else config.mdm_loss_weight,
         dtype=config.dtype,
         use_peft=bool(cfg is not None and cfg.peft is not None) or config.use_peft,
         train_command=train_command(config, cfg, dataset_repo_id),
@@ -281,7 +305,8 @@ loaded (a Hub repo id, or the same local path).
 
 - **Base VLM:** {{ base_vlm.description }}
 - **Action chunk:** {{ chunk_size }} steps predicted, {{ n_action_steps }} executed per query
-- **Training loss:** L = L_AR + {{ fm_loss_weight }} * L_FM (one VLM forward)
+- **Training loss:** L = L_AR + {{ fm_loss_weight }} * L_FM{% if mdm_loss_weight is not none %} + {{ mdm_loss_weight }} * L_MDM{% endif %} (one VLM forward)
+- **Drafter:** {{ drafter }}
 - **Precision:** `{{ dtype }}`
 {% if robot_type %}- **Robot type:** `{{ robot_type }}`
 {% endif %}{% if cameras %}- **Cameras:** {% for camera in cameras %}`{{ camera }}`{% if not loop.last %}, {% endif %}{% endfor %}
