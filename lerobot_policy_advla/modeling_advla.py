@@ -151,10 +151,12 @@ class ADVLAModel(nn.Module):
             min_period=config.min_period,
             max_period=config.max_period,
         )
-        # the masked drafter's head: built when drafting masked, or (masked_head=True) when the checkpoint has one
-        self.mdm = None
-        if config.drafter != "flow" if masked_head is None else masked_head:
-            self.mdm = MaskedActionHead(config.mdm_num_bins, config.chunk_size * action_dim, backbone.hidden_size)
+        # the masked drafter's head (bins in, bin logits out): built for drafter masked/both, or where the checkpoint
+        # being loaded has one (`masked_head`, set by ADVLAPolicy.from_pretrained); None for a flow-only model
+        if masked_head is None:
+            masked_head = config.drafter != "flow"
+        n_block = config.chunk_size * action_dim
+        self.mdm = MaskedActionHead(config.mdm_num_bins, n_block, backbone.hidden_size) if masked_head else None
         self.rtc_processor = None
         self._grammar_vocab: list[tuple[int, str]] | None = None
         self._grammar_ids: dict[torch.device, Tensor] = {}  # grammar_vocab's ids as a tensor, per device
