@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import pytest
 import torch
 from helpers import ACTION_DIM, CAMERAS, raw_batch, tiny_config
@@ -9,9 +12,13 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy, hold_padded_steps
-from lerobot_policy_advla.verifier import select_drafts, sequence_scores, token_logprobs
+from lerobot_policy_advla.verifier import select_drafts, token_logprobs
 
-KV_ATOL = 1e-4  # cached verify vs naive full forward (fp32)
+KV_RTOL = 1e-4  # cached verify vs the unpadded forward, relative to the spread of the scores (the signal)
+MUTATION_MARGIN = 100  # a mutated cached path must miss the unpadded forward by >= this many tolerances
+# Sharp tiny model for the exactness tests: at random init (std 0.02) attention is near-uniform and every score is
+# ~ -log V, so a wrong position id or mask hardly moves it (a shift of +1 changed scores by 2e-5..7e-5).
+SHARP_QK, SHARP_VO, SHARP_HEAD = 10.0, 8.0, 20.0  # multipliers of q/k, v/o and lm_head weights
 
 
 @pytest.fixture(scope="module")
@@ -32,45 +39,154 @@ def _noise(cfg, B, M, seed):
     return torch.randn(B, M, cfg.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(seed))
 
 
-def _naive_scores(model, images, ids, mask, drafts):
-    """Mean log-prob of each draft's text from a full forward of prefix + text, no cache at all."""
+def _unpadded_scores(model, images, ids, mask, drafts):
+    """Mean log-prob of each draft's text, one sample and one draft at a time, with no padding anywhere.
+
+    [image tokens][the prompt's real tokens][action text] go through the HF text model in one forward at positions
+    0..L-1, no cache and no attention mask (plain causal). Shares none of the cached path's code (`embed_prefix`,
+    `positions`, `prefill`, `tokenize_action_text`, `expand_cache`, `score_action_ids`, `token_logprobs`,
+    `sequence_scores`): only the vision tower (`embed_images`), the codec and the tokenizer.
+    """
+    text_model, head = model.backbone.vlm.model.text_model, model.backbone.vlm.lm_head
     B, M = drafts.shape[:2]
-    texts = model.codec.encode(drafts.reshape(B * M, *drafts.shape[2:]))
-    act_ids, act_mask = model.tokenize_action_text(texts, ids.device)
-    scores = []
-    for n in range(B * M):
-        b = n // M
-        pre_emb, pre_mask = model.embed_prefix([x[b : b + 1] for x in images], ids[b : b + 1], mask[b : b + 1])
-        emb = torch.cat([pre_emb, model.backbone.embed_tokens(act_ids[n : n + 1])], dim=1)
-        full_mask = torch.cat([pre_mask, act_mask[n : n + 1]], dim=1)
-        hidden, _ = model.backbone.run_lm(emb, full_mask.long(), model.positions(full_mask))
-        P = pre_emb.shape[1]
-        logits = model.backbone.lm_logits(hidden[:, P - 1 : -1])  # (1, T, V)
-        lp = torch.log_softmax(logits.float(), -1).gather(-1, act_ids[n : n + 1, :, None]).squeeze(-1)
-        scores.append(sequence_scores(lp, act_mask[n : n + 1]))
-    return torch.cat(scores).reshape(B, M)
+    out = torch.empty(B, M)
+    for b in range(B):
+        img = torch.cat([model.backbone.embed_images(x[b : b + 1]) for x in images], dim=1)  # (1, N_img, D)
+        prompt = ids[b][mask[b].bool()]  # the real tokens only
+        for m in range(M):
+            text = model.codec.encode(drafts[b, m][None].float().cpu())[0]
+            act = torch.tensor(model.tokenizer(text, add_special_tokens=False)["input_ids"])  # (T,)
+            emb = torch.cat([img, text_model.embed_tokens(torch.cat([prompt, act]))[None]], dim=1)  # (1, L, D)
+            L, T = emb.shape[1], act.shape[0]
+            hidden = text_model(inputs_embeds=emb, position_ids=torch.arange(L)[None]).last_hidden_state
+            logp = torch.log_softmax(head(hidden[0, L - T - 1 : -1]).float(), dim=-1)  # (T, V): row j predicts act[j]
+            out[b, m] = logp[torch.arange(T), act].mean()
+    return out
 
 
 def _cache_tensors(cache):
     return [(k.clone(), v.clone()) for k, v, _ in cache]
 
 
+@pytest.fixture(scope="module")
+def sharp_policy_and_batch():
+    """A tiny policy with sharp attention and LM head, and prompts of very different lengths (one padded by ~50).
+
+    q/k are scaled by SHARP_QK (attention logits x100), v/o by SHARP_VO and lm_head by SHARP_HEAD, so scores sit
+    several nats from -log V and depend on which positions each token attends and at what position ids.
+    """
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = ADVLAPolicy(cfg).eval()
+    text_model = policy.model.backbone.vlm.model.text_model
+    with torch.no_grad():
+        for layer in text_model.layers:
+            att = layer.self_attn
+            for proj, gain in ((att.q_proj, SHARP_QK), (att.k_proj, SHARP_QK), (att.v_proj, SHARP_VO),
+                               (att.o_proj, SHARP_VO)):
+                proj.weight.mul_(gain)
+        policy.model.backbone.vlm.lm_head.weight.mul_(SHARP_HEAD)
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    raw = raw_batch(2, cfg.chunk_size, seed=1)
+    raw["task"] = ["pick", "press the blue button on the left side of the table"]
+    return policy, pre(raw)
+
+
+def _smooth_drafts(B, M, H, seed):
+    """(B, M, H, A) random quadratic chunks of different amplitudes: action texts of different lengths."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0, 1, H)[None, None, :, None]
+    c = torch.randn(B, M, 3, ACTION_DIM, generator=g) * torch.linspace(0.2, 0.8, M)[None, :, None, None]
+    return (c[:, :, 0:1] + c[:, :, 1:2] * t + c[:, :, 2:3] * t**2).clamp(-1, 1)
+
+
 @torch.no_grad()
-def test_cached_verify_equals_naive_forward_and_keeps_prefix_cache(policy_and_batch):
-    policy, batch = policy_and_batch
+def test_cached_verify_has_right_position_ids_and_masks_prompt_padding(sharp_policy_and_batch):
+    """`verify` over the cached, left-padded prefix == an unpadded per-sample forward; and it would not be if the
+    action tokens' position ids were off by one or the action text attended the prompt's padding."""
+    policy, batch = sharp_policy_and_batch
     model = policy.model
     images, ids, mask = _inputs(policy, batch)
+    assert (~mask.bool()).sum(1).max() >= 20, "the test needs one prompt padded by many tokens"
     prefix = model.prefill(images, ids, mask)
     before = _cache_tensors(prefix.cache)
-    drafts = model.draft(prefix, 4, noise=_noise(policy.config, 2, 4, seed=3))
+    drafts = _smooth_drafts(2, 4, policy.config.chunk_size, seed=3)
+    lengths = model.tokenize_action_text(model.codec.encode(drafts.flatten(0, 1)), "cpu")[1].sum(1)
+    assert len(set(lengths.tolist())) > 1, "the texts must differ in length (right padding of the action text)"
     cached = model.verify(prefix, drafts)
-    naive = _naive_scores(model, images, ids, mask, drafts)
-    torch.testing.assert_close(cached, naive, atol=KV_ATOL, rtol=0)
+    reference = _unpadded_scores(model, images, ids, mask, drafts)
+    uniform = -math.log(len(model.tokenizer))
+    signal = float(reference.max() - reference.min())
+    tol = KV_RTOL * signal
+    # the scores carry signal: far from uniform and spread over the drafts (~1 nat here, vs 0.04 at random init)
+    assert float((reference - uniform).abs().min()) > 1.0 and signal > 0.5, (reference, uniform)
+    err = float((cached - reference).abs().max())
+    assert err <= tol, f"cached verify misses the unpadded forward by {err:.2e} > tol {tol:.2e}: {cached} vs {reference}"
+    # mutations: the same cached path with its bug injected through the Prefix it reads
+    mutants = {
+        "position ids +1": dataclasses.replace(prefix, next_position=prefix.next_position + 1),
+        "position ids -1": dataclasses.replace(prefix, next_position=prefix.next_position - 1),
+        "text attends prompt padding": dataclasses.replace(prefix, pad_mask=torch.ones_like(prefix.pad_mask)),
+    }
+    misses = {name: float((model.verify(p, drafts) - reference).abs().max()) for name, p in mutants.items()}
+    report = ", ".join(f"{n}: {d:.3g}" for n, d in misses.items()) + f" (tol {tol:.2e}, exact path {err:.2e})"
+    assert all(d > MUTATION_MARGIN * tol for d in misses.values()), f"a mutation went unnoticed: {report}"
+    # measured: +1 0.29, -1 0.38, padding 0.32 nats against tol 1.7e-4 (signal 1.69), exact path 1.9e-6; the same
+    # model unsharpened: signal 0.04, +1 5.6e-5, padding 5.7e-3 (a shift would pass an absolute 1e-4)
     after = _cache_tensors(prefix.cache)
     assert len(before) == len(after)
     for (k0, v0), (k1, v1) in zip(before, after, strict=True):
-        assert torch.equal(k0, k1) and torch.equal(v0, v1), "drafting/verifying modified the prefix cache"
+        assert torch.equal(k0, k1) and torch.equal(v0, v1), "verifying modified the prefix cache"
     assert prefix.cache.get_seq_length() == prefix.pad_mask.shape[1]  # still exactly the P prefix positions
+
+
+def _uncached_greedy_text(model, images, ids, mask, b):
+    """Grammar-constrained greedy decoding of sample b, the whole unpadded sequence recomputed at every token."""
+    text_model, head = model.backbone.vlm.model.text_model, model.backbone.vlm.lm_head
+    vocab = model.grammar_vocab()
+    img = torch.cat([model.backbone.embed_images(x[b : b + 1]) for x in images], dim=1)  # (1, N_img, D)
+    seq, text = ids[b][mask[b].bool()].tolist(), ""
+    for _ in range(model.config.max_action_tokens):
+        emb = torch.cat([img, text_model.embed_tokens(torch.tensor(seq))[None]], dim=1)
+        hidden = text_model(inputs_embeds=emb, position_ids=torch.arange(emb.shape[1])[None]).last_hidden_state
+        logits = head(hidden[0, -1])[[t for t, _ in vocab]]  # (K,)
+        legal = [j for j in torch.argsort(logits, descending=True).tolist()
+                 if (text or vocab[j][1][0] != " ") and model.codec.is_valid_prefix(text + vocab[j][1])]
+        if not legal:
+            break
+        seq.append(vocab[legal[0]][0])
+        text += vocab[legal[0]][1]
+        if model.codec.is_complete(text):
+            break
+    return text
+
+
+@torch.no_grad()
+def test_cached_ar_decoding_has_right_position_ids_and_masks_prompt_padding(sharp_policy_and_batch):
+    """`decode_ar` (KV cache, left-padded prompts, batch of 2) == greedy decoding recomputed from scratch per
+    token without padding; a position shift or attention to the prompt padding changes the decoded tokens."""
+    policy, batch = sharp_policy_and_batch
+    model = policy.model
+    images, ids, mask = _inputs(policy, batch)
+    old = model.config.max_action_tokens
+    model.config.max_action_tokens = 40  # enough tokens to diverge, cheap to recompute from scratch
+    try:
+        reference = [_uncached_greedy_text(model, images, ids, mask, b) for b in range(2)]
+        prefix = model.prefill(images, ids, mask)
+        assert model.decode_ar(prefix).texts == reference
+        mutants = {
+            "position ids +1": dataclasses.replace(prefix, next_position=prefix.next_position + 1),
+            "position ids -1": dataclasses.replace(prefix, next_position=prefix.next_position - 1),
+            "text attends prompt padding": dataclasses.replace(prefix, pad_mask=torch.ones_like(prefix.pad_mask)),
+        }
+        padded = int((~mask.bool()).sum(1).argmax())  # the padding mutation can only show on the padded prompt
+        for name, p in mutants.items():
+            texts = model.decode_ar(p).texts
+            rows = [padded] if "padding" in name else [0, 1]
+            assert all(texts[b] != reference[b] for b in rows), f"{name} went unnoticed: {texts} vs {reference}"
+        # measured: the 40-token texts agree exactly; +1 diverges at characters 1 and 4, padding at character 8
+    finally:
+        model.config.max_action_tokens = old
 
 
 def test_token_logprobs_alignment():
@@ -129,7 +245,7 @@ def test_argmin_returns_the_lowest_perplexity_continuous_draft(policy_and_batch)
     images, ids, mask = _inputs(policy, batch)
     noise = _noise(cfg, 2, 4, seed=5)
     out = policy.model.sample_actions(images, ids, mask, mode="adv", num_drafts=4, noise=noise)
-    naive = _naive_scores(policy.model, images, ids, mask, out.drafts)
+    naive = _unpadded_scores(policy.model, images, ids, mask, out.drafts)
     best = naive.argmax(dim=1)
     assert torch.equal(out.chosen, best)
     assert torch.equal(out.actions, out.drafts[torch.arange(2), best])  # the continuous draft, not the text
@@ -156,16 +272,85 @@ def test_kth_selection_and_diffusion_mode(policy_and_batch):
     torch.testing.assert_close(diff.actions, model.draft(prefix, 1, noise=noise[:, :1])[:, 0])
 
 
+def _randomize_expert(expert, std=0.2, seed=0):
+    """Give the adaLN-Zero gates, final_ada and out_proj (zero at init) random weights: a non-trivial velocity."""
+    g = torch.Generator().manual_seed(seed)
+    zero_init = [blk.ada for blk in expert.blocks] + [expert.final_ada, expert.out_proj]
+    with torch.no_grad():
+        for layer in zero_init:
+            for p in (layer.weight, layer.bias):
+                p.copy_(torch.randn(p.shape, generator=g) * std)
+
+
+def _drafts_attend_each_other(block):
+    """Mutation of an ExpertBlock: its self-attention runs over all M*H steps of a sample instead of each draft's H."""
+    forward = block.forward
+
+    def leaky(x, temb, k, v, mask, num_drafts):
+        N, H, D = x.shape  # one row of M*H tokens per sample; temb is the same for a sample's drafts (same t)
+        return forward(x.reshape(N // num_drafts, num_drafts * H, D), temb[::num_drafts], k, v, mask, 1).reshape(N, H, D)
+
+    return leaky
+
+
+def _draft_rows_swapped(expert):
+    """Mutation of the expert: the velocity of draft m is returned for draft m+1 (mod M) of the same sample."""
+    forward = expert.forward
+
+    def swapped(x_t, t, ctx):
+        B = ctx.attn_mask.shape[0]
+        v = forward(x_t, t, ctx)
+        return v.reshape(B, -1, *v.shape[1:]).roll(1, dims=1).flatten(0, 1)
+
+    return swapped
+
+
+def _max_joint_vs_separate(model, prefix, noise):
+    joint = model.draft(prefix, noise.shape[1], noise=noise)  # (B, M, H, A)
+    separate = torch.stack([model.draft(prefix, 1, noise=noise[:, m : m + 1])[:, 0] for m in range(noise.shape[1])], 1)
+    return float((joint - separate).abs().max())
+
+
 @torch.no_grad()
-def test_joint_drafting_equals_separate_drafting(policy_and_batch):
-    """Drafts share f_c's K/V through the side-by-side cross-attention trick: no draft sees another."""
-    policy, batch = policy_and_batch
+def test_drafts_of_one_sample_do_not_leak_into_each_other(monkeypatch):
+    """Drafting M chunks in one batch (side-by-side cross-attention queries) == drafting each alone, on an expert
+    whose velocity is not zero; leakage between a sample's drafts (shared self-attention, swapped rows) is caught.
+
+    The zero-init expert (out_proj and adaLN gates at 0) returns its noise unchanged, which hides any leak: that
+    is checked too, as the reason the test needs a randomized expert.
+    """
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = ADVLAPolicy(cfg).eval()
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     model = policy.model
-    prefix = model.prefill(*_inputs(policy, batch))
-    noise = _noise(policy.config, 2, 4, seed=9)
-    joint = model.draft(prefix, 4, noise=noise)
-    for m in range(4):
-        torch.testing.assert_close(joint[:, m], model.draft(prefix, 1, noise=noise[:, m : m + 1])[:, 0], atol=1e-5, rtol=0)
+    prefix = model.prefill(*_inputs(policy, pre(raw_batch(2, cfg.chunk_size, seed=1))))
+    noise = _noise(cfg, 2, 4, seed=9)
+    leaks = {
+        "drafts attend each other": lambda: [monkeypatch.setattr(blk, "forward", _drafts_attend_each_other(blk))
+                                             for blk in model.expert.blocks],
+        "draft rows swapped": lambda: monkeypatch.setattr(model.expert, "forward", _draft_rows_swapped(model.expert)),
+    }
+
+    def leak_sizes():
+        out = {}
+        for name, inject in leaks.items():
+            inject()
+            out[name] = _max_joint_vs_separate(model, prefix, noise)
+            monkeypatch.undo()
+        return out
+
+    assert torch.equal(model.draft(prefix, 4, noise=noise), noise)  # zero-init: the drafts are the noise...
+    assert all(d == 0 for d in leak_sizes().values())  # ...so neither leak can show
+    _randomize_expert(model.expert)
+    drafts = model.draft(prefix, 4, noise=noise)
+    assert float((drafts - noise).abs().mean()) > 0.3, "the randomized expert must move the drafts"
+    atol = 1e-5
+    exact = _max_joint_vs_separate(model, prefix, noise)
+    assert exact <= atol, f"joint drafting differs from separate drafting by {exact:.2e}"
+    misses = leak_sizes()
+    assert all(d > 1000 * atol for d in misses.values()), f"a leak went unnoticed: {misses} (atol {atol})"
+    # measured: drafts attend each other 0.24, rows swapped 4.6 against atol 1e-5 (exact path 7e-7; drafts move 1.4)
 
 
 @torch.no_grad()
