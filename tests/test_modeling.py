@@ -121,7 +121,7 @@ def test_cached_verify_has_right_position_ids_and_masks_prompt_padding(sharp_pol
     # the scores carry signal: far from uniform and spread over the drafts (~1 nat here, vs 0.04 at random init)
     assert float((reference - uniform).abs().min()) > 1.0 and signal > 0.5, (reference, uniform)
     err = float((cached - reference).abs().max())
-    assert err <= tol, f"cached verify misses the unpadded forward by {err:.2e} > tol {tol:.2e}: {cached} vs {reference}"
+    assert err <= tol, f"cached verify misses the unpadded forward by {err:.2e} > {tol:.2e}: {cached} vs {reference}"
     # mutations: the same cached path with its bug injected through the Prefix it reads
     mutants = {
         "position ids +1": dataclasses.replace(prefix, next_position=prefix.next_position + 1),
@@ -288,7 +288,8 @@ def _drafts_attend_each_other(block):
 
     def leaky(x, temb, k, v, mask, num_drafts):
         N, H, D = x.shape  # one row of M*H tokens per sample; temb is the same for a sample's drafts (same t)
-        return forward(x.reshape(N // num_drafts, num_drafts * H, D), temb[::num_drafts], k, v, mask, 1).reshape(N, H, D)
+        row = x.reshape(N // num_drafts, num_drafts * H, D)  # (B, M*H, D)
+        return forward(row, temb[::num_drafts], k, v, mask, 1).reshape(N, H, D)
 
     return leaky
 
