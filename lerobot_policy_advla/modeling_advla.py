@@ -102,6 +102,7 @@ class ADVLAOutput:
     margin: Tensor | None = None  # (B,) score(best) - score(second best)
     valid: Tensor | None = None  # (B,) ar mode: decoded text was valid
     texts: list[str] = field(default_factory=list)  # ar mode: decoded action text
+    fallback: Tensor | None = None  # (B,) ar mode: True = invalid text, `actions` is a flow draft instead
 
 
 class ADVLAModel(nn.Module):
@@ -444,7 +445,7 @@ class ADVLAModel(nn.Module):
                 raise RuntimeError(f"AR decoding produced invalid action text {bad!r} (ar_invalid_fallback='error').")
             fallback = self.draft(prefix, 1, noise=noise, generator=generator)[:, 0]  # (B, H, A)
             actions = torch.where(valid[:, None, None], actions, fallback)
-        return ADVLAOutput(actions=actions, valid=valid, texts=texts)
+        return ADVLAOutput(actions=actions, valid=valid, texts=texts, fallback=~valid)
 
 
 class ADVLAPolicy(PreTrainedPolicy):
@@ -466,6 +467,12 @@ class ADVLAPolicy(PreTrainedPolicy):
         self.init_rtc_processor()
         self._set_requires_grad()
         self.last_diagnostics: dict[str, float | list] = {}
+        # `ar` chunks whose text was invalid and replaced by a flow draft (ar_invalid_fallback="diffusion"):
+        # cumulative counts, and per batch row since the last reset() (one episode per row in lerobot-eval)
+        self.ar_chunk_count = 0
+        self.ar_fallback_count = 0
+        self.episode_ar_fallbacks: Tensor | None = None  # (B,) long
+        self._ar_fallback_announced = False
         self.reset()
 
     @classmethod
@@ -514,6 +521,7 @@ class ADVLAPolicy(PreTrainedPolicy):
         from .relative_actions import reset_chunk_anchors
 
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self.episode_ar_fallbacks = None
         reset_chunk_anchors()  # lerobot-eval resets the policy, not the postprocessor: drop stale chunk anchors
 
     def supports_rtc(self) -> bool:
@@ -581,6 +589,8 @@ class ADVLAPolicy(PreTrainedPolicy):
         rtc = {k: kwargs[k] for k in ("inference_delay", "prev_chunk_left_over", "execution_horizon") if k in kwargs}
         out = self.model.sample_actions(self._images(batch), ids, mask, noise=noise, generator=generator, **rtc)
         self.last_diagnostics = self._diagnostics(out)
+        if out.fallback is not None:
+            self._count_ar_fallbacks(out.fallback)
         # ar mode decodes text and ignores the leftover (out.drafts is None there)
         guided = self.model.rtc_enabled() and rtc.get("prev_chunk_left_over") is not None and out.drafts is not None
         self.last_diagnostics["rtc_guided"] = guided
@@ -592,6 +602,23 @@ class ADVLAPolicy(PreTrainedPolicy):
                 out.drafts.shape[1], rtc.get("inference_delay"), self.config.rtc_config.execution_horizon,
             )
         return out.actions
+
+    def _count_ar_fallbacks(self, fallback: Tensor) -> None:
+        """Tally `ar` chunks replaced by a flow draft (fallback (B,) bool); say so once, in one log line."""
+        fallback = fallback.detach().cpu()
+        n = int(fallback.sum())
+        self.ar_chunk_count += fallback.numel()
+        self.ar_fallback_count += n
+        if self.episode_ar_fallbacks is None or self.episode_ar_fallbacks.shape != fallback.shape:
+            self.episode_ar_fallbacks = torch.zeros(fallback.shape, dtype=torch.long)
+        self.episode_ar_fallbacks += fallback.long()
+        if n and not self._ar_fallback_announced:
+            self._ar_fallback_announced = True
+            logger.warning(
+                "ADVLA ar mode: %d of %d chunk(s) had invalid action text and were replaced by a flow-matching draft "
+                "(ar_invalid_fallback='diffusion'); counted in policy.ar_fallback_count / ar_chunk_count.",
+                n, fallback.numel(),
+            )
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
@@ -612,6 +639,8 @@ class ADVLAPolicy(PreTrainedPolicy):
             )
         if out.valid is not None:
             d.update(ar_valid=out.valid.tolist(), ar_texts=out.texts)
+        if out.fallback is not None:
+            d.update(ar_fallback=out.fallback.tolist())
         return d
 
     # ---- Hub and PEFT hooks (LeRobot's push_model_to_hub / wrap_with_peft call these) ----------------------

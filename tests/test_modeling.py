@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 
 import pytest
@@ -12,6 +13,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy, hold_padded_steps
+from lerobot_policy_advla.textual_fast import DecodedActions
 from lerobot_policy_advla.verifier import select_drafts, token_logprobs
 
 KV_RTOL = 1e-4  # cached verify vs the unpadded forward, relative to the spread of the scores (the signal)
@@ -368,6 +370,50 @@ def test_ar_mode_returns_decoded_text_actions_and_validity(policy_and_batch):
             assert model.codec.is_complete(out.texts[b])
         else:  # explicit fallback: a flow-matching draft, never NaN or zeros
             assert torch.isfinite(out.actions[b]).all()
+
+
+class _Row1Invalid:
+    """The codec, except that decoding says row 0's text is valid (every value 0.25) and row 1's is not."""
+
+    def __init__(self, codec):
+        self._codec = codec
+
+    def __getattr__(self, name):
+        return getattr(self._codec, name)
+
+    def decode(self, texts):
+        valid = torch.tensor([True, False])
+        actions = torch.full_like(self._codec.decode(texts).actions, 0.25)
+        return DecodedActions(actions=actions.masked_fill(~valid[:, None, None], float("nan")), valid=valid)
+
+
+@torch.no_grad()
+def test_ar_fallback_to_a_flow_draft_is_counted_per_chunk_and_logged_once(policy_and_batch, monkeypatch, caplog):
+    """`ar` replaces an invalid text by a flow draft (ar_invalid_fallback="diffusion"). Each replaced chunk must be
+    counted (output, diagnostics, policy counters, per episode row) and announced once, so no `ar` figure can be
+    partly diffusion unnoticed. Row 0's text is made valid and row 1's invalid: a count of all or no chunks fails."""
+    policy, batch = policy_and_batch
+    model, cfg = policy.model, policy.config
+    monkeypatch.setattr(model, "codec", _Row1Invalid(model.codec))
+    monkeypatch.setattr(cfg, "inference_mode", "ar")
+    monkeypatch.setattr(cfg, "max_action_tokens", 8)
+    monkeypatch.setattr(policy, "_ar_fallback_announced", False)
+    assert cfg.ar_invalid_fallback == "diffusion"  # the default
+    policy.reset()
+    chunks0, fallbacks0 = policy.ar_chunk_count, policy.ar_fallback_count
+    noise = _noise(cfg, 2, 1, seed=4)
+    with caplog.at_level(logging.INFO, logger="lerobot_policy_advla.modeling_advla"):
+        chunks = [policy.predict_action_chunk(batch, noise=noise) for _ in range(3)]
+    assert policy.last_diagnostics["ar_fallback"] == [False, True]
+    assert policy.last_diagnostics["ar_valid"] == [True, False]
+    assert (policy.ar_chunk_count - chunks0, policy.ar_fallback_count - fallbacks0) == (6, 3)
+    assert policy.episode_ar_fallbacks.tolist() == [0, 3]
+    flow = model.draft(model.prefill(*_inputs(policy, batch)), 1, noise=noise)[:, 0]  # (B, H, A)
+    assert torch.all(chunks[0][0] == 0.25) and torch.equal(chunks[0][1], flow[1])  # text chunk / flow draft
+    lines = [r for r in caplog.records if "ar_fallback_count" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].exc_info is None and "1 of 2 chunk" in lines[0].getMessage()
+    policy.reset()  # a new episode: the per-row tally restarts, the cumulative counts stay
+    assert policy.episode_ar_fallbacks is None and policy.ar_fallback_count - fallbacks0 == 3
 
 
 def test_ar_invalid_fallback_error_raises(policy_and_batch):
