@@ -14,7 +14,12 @@ and turns off multisampling; at the policy's input size the frames stay within a
 default render (measured per task, `renderer_check` in the JSON), at about 2-3x fewer ms per step. `default`
 renders exactly as lerobot-eval does (what the demo's recorder trains on).
 
-Intervals: 95% Wilson per mode; adv - diffusion (and adv - ar) as a paired bootstrap over (task, seed) episodes.
+`ar` is reported as two rows: `ar (with fallback)` (every episode; a chunk whose action text is invalid is
+replaced by a flow draft, `ar_invalid_fallback=diffusion`) and `ar (pure)` (only the episodes in which no chunk fell
+back), each with the fallback rate (fallback chunks / `ar` chunks) and the share of pure episodes beside it.
+
+Intervals: 95% Wilson per mode; adv - diffusion, adv - ar (every episode) and adv - ar pure (the same seeds, only
+the episodes `ar` decoded without fallback) as paired bootstraps over (task, seed) episodes.
 Writes <out>.json and <out>.md.
 """
 
@@ -127,20 +132,62 @@ def load_policy(checkpoint: Path, env_cfg, device: str):
 
 
 def evaluate(policy, procs, vec_env, mode: str, episodes: int, start_seed: int) -> dict:
+    """`episodes` episodes of one mode, one batched rollout at a time (seeds start_seed.. as one eval_policy call).
+
+    In `ar` mode also the chunks per episode and how many of them fell back to a flow draft (invalid action text,
+    `ar_invalid_fallback="diffusion"`), read from the policy's per-row tally after each rollout.
+    """
     from lerobot.scripts.lerobot_eval import eval_policy
 
     pre, post, env_pre, env_post = procs
     policy.config.inference_mode = mode
+    n_envs = vec_env.num_envs
+    out = {"successes": [], "seeds": [], **({"ar_chunks": [], "ar_fallbacks": []} if mode == "ar" else {})}
     t0 = time.perf_counter()
-    with torch.no_grad():
-        info = eval_policy(vec_env, policy, env_pre, env_post, pre, post, n_episodes=episodes,
-                           max_episodes_rendered=0, start_seed=start_seed)
-    per_episode = info["per_episode"]
-    return {"successes": [bool(e["success"]) for e in per_episode], "seeds": [int(e["seed"]) for e in per_episode],
-            "wall_s": time.perf_counter() - t0}
+    for start in range(start_seed, start_seed + episodes, n_envs):
+        chunks0 = policy.ar_chunk_count
+        with torch.no_grad():
+            info = eval_policy(vec_env, policy, env_pre, env_post, pre, post, n_episodes=n_envs,
+                               max_episodes_rendered=0, start_seed=start)
+        out["successes"] += [bool(e["success"]) for e in info["per_episode"]]
+        out["seeds"] += [int(e["seed"]) for e in info["per_episode"]]
+        if mode == "ar":  # every row of a batched rollout is asked for the same number of chunks
+            tally = policy.episode_ar_fallbacks
+            out["ar_chunks"] += [(policy.ar_chunk_count - chunks0) // n_envs] * n_envs
+            out["ar_fallbacks"] += tally.tolist() if tally is not None else [0] * n_envs
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def mode_row(successes: list[bool], wall_s: float, **extra) -> dict:
+    lo, hi = common.wilson_interval(sum(successes), len(successes))
+    rate = sum(successes) / len(successes) if successes else float("nan")
+    return {"success_rate": rate, "ci95": [lo, hi], "successes": int(sum(successes)), "episodes": len(successes),
+            "wall_s": wall_s, **extra}
+
+
+def ar_rows(per_task: dict, tasks: list[str]) -> dict:
+    """`ar` as two rows: with fallback (every episode) and pure (only the episodes with no fallback chunk).
+
+    Both carry the fallback rate (fallback chunks / `ar` chunks over the episodes of the row) and the share of
+    episodes that were pure AR, so no `ar` success rate is read without knowing how much of it was diffusion.
+    """
+    runs = [per_task[t]["ar"] for t in tasks]
+    succ = [s for r in runs for s in r["successes"]]
+    fb = [f for r in runs for f in r["ar_fallbacks"]]
+    ch = [c for r in runs for c in r["ar_chunks"]]
+    pure = [s for s, f in zip(succ, fb, strict=True) if f == 0]
+    shared = {"ar_fallback_chunks": int(sum(fb)), "ar_chunks": int(sum(ch)),
+              "ar_fallback_rate": sum(fb) / max(sum(ch), 1), "pure_episodes": len(pure),
+              "pure_episode_rate": len(pure) / max(len(succ), 1), "all_episodes": len(succ)}
+    wall = sum(r["wall_s"] for r in runs)
+    return {"ar (with fallback)": mode_row(succ, wall, **shared),
+            "ar (pure)": mode_row(pure, wall, **shared)}
 
 
 def paired_difference(a: list[bool], b: list[bool]) -> dict:
+    if not a:
+        return {"points": float("nan"), "ci95_points": [float("nan")] * 2, "n": 0}
     d = np.asarray(a, float) - np.asarray(b, float)
     lo, hi = common.bootstrap_ci(d)
     return {"points": 100 * float(d.mean()), "ci95_points": [100 * lo, 100 * hi], "n": int(d.size)}
@@ -164,13 +211,19 @@ def run(args) -> dict:
     common.finish_machine_info(info)
     modes = {}
     for mode in args.modes:
+        if mode == "ar":
+            modes.update(ar_rows(per_task, args.tasks))
+            continue
         succ = [s for task in args.tasks for s in per_task[task][mode]["successes"]]
-        lo, hi = common.wilson_interval(sum(succ), len(succ))
-        modes[mode] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
-                       "episodes": len(succ), "wall_s": sum(per_task[t][mode]["wall_s"] for t in args.tasks)}
+        modes[mode] = mode_row(succ, sum(per_task[t][mode]["wall_s"] for t in args.tasks))
     flat = {m: [s for t in args.tasks for s in per_task[t][m]["successes"]] for m in args.modes}
     diffs = {f"adv_minus_{m}": paired_difference(flat["adv"], flat[m]) for m in args.modes if m != "adv"
              and "adv" in flat}
+    if "adv" in flat and "ar" in flat:  # the same seeds, restricted to the episodes `ar` decoded without fallback
+        pure = [f == 0 for t in args.tasks for f in per_task[t]["ar"]["ar_fallbacks"]]
+        diffs["adv_minus_ar_pure"] = paired_difference([a for a, p in zip(flat["adv"], pure, strict=True) if p],
+                                                       [b for b, p in zip(flat["ar"], pure, strict=True) if p])
+        diffs["adv_minus_ar"]["note"] = "ar with fallback: every episode"
     targets = {}
     if "adv_minus_diffusion" in diffs:
         d = diffs["adv_minus_diffusion"]
@@ -184,10 +237,21 @@ def run(args) -> dict:
             "targets": targets}
 
 
+def _pct(rate: float) -> str:
+    return "n/a" if rate != rate else f"{100 * rate:.1f}%"
+
+
+def _fallback(row: dict) -> str:
+    if "ar_fallback_rate" not in row:
+        return ""
+    return (f"{100 * row['ar_fallback_rate']:.1f}% of {row['ar_chunks']} chunks; "
+            f"{row['pure_episodes']}/{row['all_episodes']} episodes pure")
+
+
 def render_markdown(result: dict) -> str:
     s = result["setup"]
-    rows = [[m, f"{100 * r['success_rate']:.1f}%", f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]",
-             f"{r['successes']}/{r['episodes']}", r["wall_s"]] for m, r in result["modes"].items()]
+    rows = [[m, _pct(r["success_rate"]), f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]",
+             f"{r['successes']}/{r['episodes']}", _fallback(r), r["wall_s"]] for m, r in result["modes"].items()]
     drows = [[k, d["points"], f"[{d['ci95_points'][0]:.1f}, {d['ci95_points'][1]:.1f}]", d["n"]]
              for k, d in result["paired_differences"].items()]
     checks = "; ".join(f"{c['task']}: mean {c['mean_abs_diff_255']:.2f}/255, max {c['max_abs_diff_255']:.0f}/255"
@@ -202,7 +266,11 @@ def render_markdown(result: dict) -> str:
         f"{s['episodes_per_task']} seeds per task from {s['start_seed']}, at most {s['max_steps']} steps, renderer "
         f"`{s['renderer']}` (vs default frame: {checks}).",
         "",
-        common.markdown_table(["mode", "success", "95% CI (Wilson)", "successes", "wall s"], rows),
+        common.markdown_table(["mode", "success", "95% CI (Wilson)", "successes", "ar fallback", "wall s"], rows),
+        "",
+        "`ar (with fallback)`: every episode, including chunks whose invalid action text was replaced by a flow "
+        "draft (`ar_invalid_fallback=diffusion`); `ar (pure)`: only the episodes in which no chunk fell back. "
+        "ar fallback = fallback chunks / `ar` chunks over all `ar` episodes, and pure episodes / episodes.",
         "",
         common.markdown_table(["paired difference", "points", "95% CI", "episodes"], drows),
         "",

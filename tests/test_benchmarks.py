@@ -324,11 +324,19 @@ def test_sim_success_smoke(metaworld_checkpoint, tmp_path):
     sim_success.main(["--checkpoint", str(metaworld_checkpoint), "--episodes", "1", "--max-steps", "4",
                       "--out", str(stem)])
     res = _read(stem)
-    assert set(res["modes"]) == {"adv", "diffusion", "ar"}
-    for mode, row in res["modes"].items():
-        assert row["episodes"] == 1 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1, mode
+    assert set(res["modes"]) == {"adv", "diffusion", "ar (with fallback)", "ar (pure)"}
+    for mode in ("adv", "diffusion", "ar"):
         assert res["per_task"]["button-press-topdown-v3"][mode]["seeds"] == [1000]  # same seed for every mode
-    assert set(res["paired_differences"]) == {"adv_minus_diffusion", "adv_minus_ar"}
+    for mode, row in res["modes"].items():
+        if row["episodes"]:
+            assert row["episodes"] == 1 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1, mode
+    ar_run = res["per_task"]["button-press-topdown-v3"]["ar"]
+    assert ar_run["ar_chunks"][0] >= 1 and 0 <= ar_run["ar_fallbacks"][0] <= ar_run["ar_chunks"][0]
+    fb, pure = res["modes"]["ar (with fallback)"], res["modes"]["ar (pure)"]
+    assert fb["ar_fallback_rate"] == pytest.approx(ar_run["ar_fallbacks"][0] / ar_run["ar_chunks"][0])
+    assert pure["episodes"] == int(ar_run["ar_fallbacks"][0] == 0) == fb["pure_episodes"]
+    assert set(res["paired_differences"]) == {"adv_minus_diffusion", "adv_minus_ar", "adv_minus_ar_pure"}
+    assert "| ar (pure) |" in stem.with_suffix(".md").read_text()
     check = res["renderer_check"][0]
     assert check["renderer"] == "fast" and check["mean_abs_diff_255"] < 5  # fast frames ~ default frames
 
