@@ -5,7 +5,10 @@
 
 What is timed (batch 1, one chunk per call, warm-up rounds first, then `--reps` interleaved rounds):
 - `adv` for M in --drafts (4 Euler steps by default), `diffusion` (one draft), `ar` (grammar-constrained greedy
-  decoding), each through `ADVLAPolicy.predict_action_chunk` on a preprocessed batch (the user-facing call);
+  decoding), each through `ADVLAPolicy.predict_action_chunk` on a preprocessed batch (the user-facing call).
+  `ar` is reported as two rows: `ar (with fallback)` over every timed call, and `ar (pure)` over the calls whose
+  text was valid (an invalid text is replaced by a flow draft, `ar_invalid_fallback=diffusion`, and that call is
+  no AR measurement), each with the fallback rate of the timed calls beside it (one fixed input: 0 or 100%);
 - LeRobot's `SmolVLAPolicy.predict_action_chunk` built from a local SmolVLM folder with the same text/vision
   sizes, cameras, resolution and chunk length (10 flow steps, its default), with all text layers (matched) and,
   where it differs, with SmolVLA's default of the first 16 layers;
@@ -204,8 +207,19 @@ def check_recipe_matches(policy, inputs, noise) -> None:
         raise AssertionError("benchmark phase recipe diverged from ADVLAModel.sample_actions: update adv_phases")
 
 
-def build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla):
-    """name -> zero-argument call; `clocks` receives the per-M phase clocks."""
+def recording_ar_fallback(policy, call, log: list[bool]) -> Callable[[], object]:
+    """`call` (an `ar` predict_action_chunk), appending to `log` whether its chunk fell back to a flow draft."""
+
+    def recorded():
+        out = call()
+        log.append(any(policy.last_diagnostics.get("ar_fallback", [])))
+        return out
+
+    return recorded
+
+
+def build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla, ar_log):
+    """name -> zero-argument call; `clocks` receives the per-M phase clocks, `ar_log` the `ar` calls' fallbacks."""
     H, A = policy.config.chunk_size, policy.model.action_dim
     fns: dict[str, Callable[[], object]] = {}
     for M in args.drafts:
@@ -216,7 +230,8 @@ def build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla):
     noise8 = draft_noise(args, 1, 8, H, A, device)
     fns["diffusion"] = advla_call(policy, batch, noise8[:, :1], inference_mode="diffusion")
     ar_cap = {"max_action_tokens": args.ar_max_tokens} if args.ar_max_tokens else {}
-    fns["ar"] = advla_call(policy, batch, noise8[:, :1], inference_mode="ar", **ar_cap)
+    ar_call = advla_call(policy, batch, noise8[:, :1], inference_mode="ar", **ar_cap)
+    fns["ar"] = recording_ar_fallback(policy, ar_call, ar_log)  # split into pure / with fallback in `assemble`
     if not args.checkpoint:
         with torch.no_grad():
             drafts8 = policy.model.draft(policy.model.prefill(*inputs), 8, noise=noise8)  # (1, 8, H, A)
@@ -228,7 +243,7 @@ def build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla):
     if not args.skip_before:
         fns["adv M=8 (before)"] = legacy_inference.patched(policy.model, advla_call(
             policy, batch, noise8, inference_mode="adv", num_drafts=8))
-        fns["ar (before)"] = legacy_inference.patched(policy.model, fns["ar"])  # same greedy tokens, old code
+        fns["ar (before)"] = legacy_inference.patched(policy.model, ar_call)  # same greedy tokens, old code
     for name, (sv_policy, sv_batch, _) in smolvla.items():
         fns[name] = (lambda p=sv_policy, b=sv_batch: _smolvla_call(p, b))
     return fns
@@ -297,7 +312,8 @@ def run(args) -> dict:
         inputs = (policy._images(batch), *policy._prompt(batch))
         check_recipe_matches(policy, inputs, draft_noise(args, 1, 8, setup.chunk_size, policy.model.action_dim, device))
         clocks: dict[int, PhaseClock] = {}
-        fns = build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla)
+        ar_log: list[bool] = []
+        fns = build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla, ar_log)
         fns.update(preprocessor_variants(args, setup, pre, {n: v[2] for n, v in smolvla.items()}))
         untimed = {name: fn for name, fn in fns.items() if not name.endswith("phases")}
         if args.memory_probe:
@@ -307,11 +323,13 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         timings = common.interleaved_timings(fns, reps=args.reps, warmup=args.warmup, device=device)
         timing_s = time.perf_counter() - t0
+        ar_fallbacks = ar_log[args.warmup : args.warmup + args.reps]  # the timed calls, in order
+        assert len(ar_log) == args.warmup + args.reps, "the ar variant was called outside the timed rounds"
         memory = cpu_memory if cpu_memory is not None else measure_memory(args, untimed, device)
         ar_info = ar_diagnostics(policy, batch, device, args.ar_max_tokens)
         sizes = model_sizes(policy, smolvla)
     common.finish_machine_info(info)
-    return assemble(args, setup, info, timings, clocks, memory, ar_info, sizes, build_s, timing_s)
+    return assemble(args, setup, info, timings, clocks, memory, ar_info, sizes, build_s, timing_s, ar_fallbacks)
 
 
 def measure_memory(args, fns: dict, device: torch.device) -> dict:
@@ -340,12 +358,28 @@ def model_sizes(policy, smolvla) -> dict:
     return out
 
 
-def assemble(args, setup, info, timings, clocks, memory, ar_info, sizes, build_s, timing_s) -> dict:
+def ar_rows(secs: list[float], fallbacks: list[bool], extra: dict) -> dict:
+    """The timed `ar` calls as `ar (with fallback)` (all) and `ar (pure)` (valid text only), fallback rate in both."""
+    n_fb = sum(fallbacks)
+    rate = {"ar_fallback_rate": n_fb / max(len(fallbacks), 1), "ar_fallback_calls": n_fb, "ar_calls": len(fallbacks)}
+    pure = [s for s, fb in zip(secs, fallbacks, strict=True) if not fb]
+    nan = float("nan")
+    pure_total = common.summarize(pure) if pure else {"median_ms": nan, "p90_ms": nan, "mean_ms": nan,
+                                                      "min_ms": nan, "n": 0}
+    return {"ar (with fallback)": {"total": common.summarize(secs), **rate, **extra},
+            "ar (pure)": {"total": pure_total, **rate, **extra}}
+
+
+def assemble(args, setup, info, timings, clocks, memory, ar_info, sizes, build_s, timing_s, ar_fallbacks) -> dict:
     rows = {}
     for name, secs in timings.items():
         if name.endswith("phases"):
             continue
-        rows[name] = {"total": common.summarize(secs), **({"memory": memory[name]} if name in memory else {})}
+        extra = {"memory": memory[name]} if name in memory else {}
+        if name == "ar":
+            rows.update(ar_rows(secs, ar_fallbacks, {**extra, "action_tokens": common.median(ar_info["tokens"])}))
+            continue
+        rows[name] = {"total": common.summarize(secs), **extra}
     for M, clock in clocks.items():
         phases = {k: common.summarize(v) for k, v in clock.times.items() if k != "action_tokens"}
         rows[f"adv M={M}"]["phases"] = phases
@@ -353,7 +387,6 @@ def assemble(args, setup, info, timings, clocks, memory, ar_info, sizes, build_s
         rows[f"adv M={M}"]["verify_over_floor"] = phases["verify"]["median_ms"] / phases["verify_floor"]["median_ms"]
         rows[f"adv M={M}"]["verify_over_lm_forward"] = (phases["verify"]["median_ms"]
                                                          / phases["lm_forward_floor"]["median_ms"])
-    rows["ar"]["action_tokens"] = common.median(ar_info["tokens"])
     result = {
         "benchmark": "latency",
         "command": " ".join(["python", *sys.argv]),
@@ -380,6 +413,13 @@ def _median(rows, name):
     return rows[name]["total"]["median_ms"] if name in rows else None
 
 
+def _fallback_note(row: dict) -> str:
+    """'ar fallback 5% of 20 calls' for an `ar` row, '' for any other."""
+    if "ar_fallback_rate" not in row:
+        return ""
+    return f"ar fallback {100 * row['ar_fallback_rate']:.0f}% of {row['ar_calls']} calls"
+
+
 def targets(result: dict, args) -> dict:
     """The issue's latency targets as measured ratios, each with its threshold and whether it is met."""
     rows, cuda = result["rows"], result["setup"]["device"].startswith("cuda")
@@ -392,10 +432,11 @@ def targets(result: dict, args) -> dict:
         out["verify_over_lm_body_M8"] = {"value": r, "target": "detail: body only, no LM head", "met": None}
     ar_names = [n for n in rows if n.startswith("ar") and "(before)" not in n]
     for name in ar_names:
-        if adv8:
+        if adv8 and rows[name]["total"]["n"]:
             r = _median(rows, name) / adv8
             need = 5.0 if cuda else 3.0
-            out[f"{name}_over_adv_M8"] = {"value": r, "target": f">= {need}", "met": r >= need}
+            note = _fallback_note(rows[name]) or "teacher-forced: no fallback"
+            out[f"{name}_over_adv_M8"] = {"value": r, "target": f">= {need} ({note})", "met": r >= need}
     if adv8:
         r = adv8 / _median(rows, "diffusion")
         out["adv_M8_over_diffusion"] = {"value": r, "target": "<= 1.3 (GPU, smolvlm2-500m)", "met": r <= 1.3}
@@ -410,7 +451,7 @@ def targets(result: dict, args) -> dict:
                                f"ratio_M{ms[-1]}_over_M{ms[0]}": ys[-1] / ys[0],
                                "target": "sub-linear (exponent < 1)", "met": common.loglog_slope(ms, ys) < 1.0}
     for name in [n for n in rows if n.endswith("(before)")]:
-        after = name.replace(" (before)", "")
+        after = {"ar (before)": "ar (with fallback)"}.get(name, name.replace(" (before)", ""))
         out[f"speedup {after}"] = {"before_ms": _median(rows, name), "after_ms": _median(rows, after),
                                    "speedup": _median(rows, name) / _median(rows, after)}
     return out
@@ -422,14 +463,15 @@ def targets(result: dict, args) -> dict:
 def render_markdown(result: dict) -> str:
     s, rows = result["setup"], result["rows"]
     phase_names = ["prefill", "draft", "render", "verify", "select", "verify_floor", "lm_forward_floor"]
-    header = ["variant", "median ms", "p90 ms", *[f"{p} ms" for p in phase_names], "action tokens", "peak extra MiB"]
+    header = ["variant", "median ms", "p90 ms", *[f"{p} ms" for p in phase_names], "action tokens", "peak extra MiB",
+              "ar fallback"]
     table = []
     for name, row in rows.items():
         ph = row.get("phases", {})
         table.append([name, row["total"]["median_ms"], row["total"]["p90_ms"],
                       *[ph[p]["median_ms"] if p in ph else "" for p in phase_names],
                       row.get("action_tokens", ""),
-                      row["memory"]["peak_extra_mb"] if "memory" in row else ""])
+                      row["memory"]["peak_extra_mb"] if "memory" in row else "", _fallback_note(row)])
     trows = []
     for name, t in result["targets"].items():
         if "value" in t:

@@ -120,8 +120,13 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
     res = _read(stem)
     _check_machine(res["machine"])
     rows = res["rows"]
-    assert {"adv M=1", "adv M=8", "diffusion", "ar", "smolvla 10 steps", "adv M=8 (before)"} <= set(rows)
+    assert {"adv M=1", "adv M=8", "diffusion", "ar (with fallback)", "ar (pure)", "smolvla 10 steps",
+            "adv M=8 (before)"} <= set(rows)
+    assert "ar" not in rows  # never an `ar` latency without its fallback rate
     assert any(name.startswith("ar@T=") for name in rows)
+    fb, pure = rows["ar (with fallback)"], rows["ar (pure)"]
+    assert fb["ar_calls"] == 2 and fb["total"]["n"] == 2 and fb["ar_fallback_rate"] == pure["ar_fallback_rate"]
+    assert pure["total"]["n"] == 2 - fb["ar_fallback_calls"]  # pure = the timed calls without fallback
     for M in (1, 8):
         row = rows[f"adv M={M}"]
         phases = sum(row["phases"][p]["median_ms"] for p in ("prefill", "draft", "render", "verify", "select"))
@@ -130,7 +135,9 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
         # the LM-forward floor is the body plus the head: never below the body alone
         assert row["verify_over_lm_forward"] <= row["verify_over_floor"]
     t = res["targets"]
-    assert {"verify_over_lm_forward_M8", "ar_over_adv_M8", "adv_M8_over_diffusion", "latency_vs_M"} <= set(t)
+    assert {"verify_over_lm_forward_M8", "ar (with fallback)_over_adv_M8", "adv_M8_over_diffusion",
+            "latency_vs_M"} <= set(t)
+    assert "ar fallback" in t["ar (with fallback)_over_adv_M8"]["target"]
     assert t["verify_over_lm_forward_M8"]["met"] == (t["verify_over_lm_forward_M8"]["value"] <= 1.2)
     assert res["model_sizes"]["advla"]["params"] > 0 and res["model_sizes"]["smolvla 10 steps"]["params"] > 0
     assert "| adv M=8 |" in stem.with_suffix(".md").read_text()
