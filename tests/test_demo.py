@@ -1,6 +1,7 @@
 """`advla-demo --quick`: the README's main job end to end (record -> lerobot-train -> lerobot-eval x2 -> report).
 
-Slow (a few minutes on 2 cores: recording, 150 training steps, two evaluations whose episodes are capped at 100
+The verifier statistics of the report are checked on their own first, fast, on hand-made drafts. The end-to-end
+run is slow (a few minutes on 2 cores: recording, 150 training steps, two evaluations whose episodes are capped at 100
 steps through `--env.type=advla_metaworld`), but it is the one test that shows the whole method through LeRobot's
 own tools, so CI runs it.
 """
@@ -11,11 +12,77 @@ import json
 import math
 
 import pytest
+import torch
 from helpers import cli, run_cli
 
-pytestmark = pytest.mark.slow
+from lerobot_policy_advla.demo.report import _markdown, upgrade_legacy_verifier
+from lerobot_policy_advla.demo.verifier_analysis import selection_summary
 
 
+def _frames(n=40, M=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    error = torch.rand(n, M, generator=g) * 0.01  # (N, M) draft MSE
+    return error, error + 0.002 * torch.rand(n, M, generator=g)  # perplexity that tracks the error, with noise
+
+
+def test_verifier_report_tells_an_informative_verifier_from_an_inverted_one():
+    """The report's verifier numbers must be able to say "verification hurts". The old headline, "the chosen
+    draft's perplexity is below the rejected ones'", holds for any scores under argmin, so it cannot: here it holds
+    for a perplexity that tracks the error and for its inverse, while chosen - random, the oracle gap and the rank
+    correlation flip."""
+    error, ppl = _frames()
+    verdicts = {}
+    for name, p in (("tracks error", ppl), ("inverted", -ppl)):
+        chosen = p.argmin(1)  # what argmin selection executes
+        rejected = p.masked_fill(torch.nn.functional.one_hot(chosen, p.shape[1]).bool(), float("inf"))
+        assert bool((p.gather(1, chosen[:, None])[:, 0] <= rejected.min(1).values).all())  # true by construction
+        verdicts[name] = selection_summary(p, error, chosen)
+    good, bad = verdicts["tracks error"], verdicts["inverted"]
+    assert good["chosen_minus_random"]["ci95"][1] < 0 < bad["chosen_minus_random"]["ci95"][0]
+    assert good["spearman_ppl_vs_error"]["mean"] > 0.5 > -0.5 > bad["spearman_ppl_vs_error"]["mean"]
+    assert good["chosen_minus_oracle"]["mean"] < bad["chosen_minus_oracle"]["mean"]
+    for s in (good, bad):  # each value sits inside its own interval
+        for key in ("chosen_minus_random", "chosen_minus_oracle", "spearman_ppl_vs_error"):
+            lo, hi = s[key]["ci95"]
+            assert lo <= s[key]["mean"] <= hi, key
+
+
+def test_random_baseline_is_the_mean_over_the_drafts_not_draft_0():
+    """One definition of "random": the expected error of a uniformly random draft (mean over the M drafts). With
+    draft 0 made the worst of every frame, the draft-0 baseline of the old report would call any choice a gain."""
+    error, ppl = _frames()
+    error[:, 0] = 1.0  # draft 0: always the worst
+    chosen = ppl.argmin(1)
+    s = selection_summary(ppl, error, chosen)
+    assert s["mse_random"] == pytest.approx(float(error.mean()), rel=1e-6)
+    err_chosen = error[torch.arange(error.shape[0]), chosen]
+    assert s["chosen_minus_random"]["mean"] == pytest.approx(float((err_chosen - error.mean(1)).mean()), rel=1e-5)
+    assert s["chosen_minus_random"]["mean"] > float((err_chosen - error[:, 0]).mean())  # draft 0 flatters argmin
+    assert s["mse_oracle"] <= s["mse_chosen"] and s["mse_oracle"] <= s["mse_random"]
+
+
+def test_legacy_report_upgrade_keeps_every_number():
+    """The committed demo report predates the per-frame format: its chosen/rejected lists convert losslessly."""
+    error, ppl = _frames(n=5, M=4)
+    chosen = ppl.argmin(1)
+    others = [[m for m in range(4) if m != int(c)] for c in chosen]
+    legacy = {"frames": 5, "num_drafts": 4, "perplexity_chosen": ppl[torch.arange(5), chosen].tolist(),
+              "perplexity_rejected": [float(ppl[i, m]) for i, o in enumerate(others) for m in o],
+              "error_chosen": error[torch.arange(5), chosen].tolist(),
+              "error_rejected": [float(error[i, m]) for i, o in enumerate(others) for m in o]}
+    upgraded, direct = upgrade_legacy_verifier(legacy)["summary"], selection_summary(ppl, error, chosen)
+    for key in ("mse_chosen", "mse_random", "mse_oracle", "chosen_beats_random_rate"):
+        assert upgraded[key] == pytest.approx(direct[key], rel=1e-6), key
+    for key in ("chosen_minus_random", "chosen_minus_oracle", "spearman_ppl_vs_error"):
+        assert upgraded[key]["mean"] == pytest.approx(direct[key]["mean"], rel=1e-5, abs=1e-12), key
+    result = {"plan": {"task": "t", "held_out": 1, "steps": 1, "batch_size": 1}, "eval": {},
+              "verifier": upgrade_legacy_verifier(legacy), "timings_s": {}, "total_s": 0.0, "commands": {},
+              "losses": [], "recording": {"episodes": 1, "frames": 1, "seeds": [0]}}
+    md = _markdown(result, "report.png")
+    assert "| chosen - random (< 0: verification helps) |" in md and "perplexity, rejected" not in md
+
+
+@pytest.mark.slow
 def test_quick_demo_writes_a_complete_report(tmp_path):
     out = tmp_path / "demo"
     run_cli([cli("advla-demo"), "--quick", "--quiet", "--output-dir", str(out)], cwd=tmp_path, timeout=1800)
@@ -28,17 +95,23 @@ def test_quick_demo_writes_a_complete_report(tmp_path):
     losses = report["losses"]
     assert len(losses) >= 2 and all(math.isfinite(r["loss"]) for r in losses)
     assert losses[-1]["loss"] < losses[0]["loss"], losses
-    v = report["verifier"]
-    assert v["frames"] > 0 and len(v["perplexity_rejected"]) == v["frames"] * (v["num_drafts"] - 1)
-    k = v["num_drafts"] - 1  # argmin selection: each frame's chosen draft has the lowest perplexity of its M
-    assert all(c <= min(v["perplexity_rejected"][i * k : (i + 1) * k]) for i, c in enumerate(v["perplexity_chosen"]))
+    v, s = report["verifier"], report["verifier"]["summary"]
+    assert v["frames"] > 0 and len(v["error"]) == len(v["perplexity"]) == len(v["chosen"]) == v["frames"]
+    assert all(len(row) == v["num_drafts"] for row in v["error"] + v["perplexity"])
+    err = torch.tensor(v["error"])
+    assert s["mse_random"] == pytest.approx(float(err.mean()), rel=1e-5)  # random = the mean over the M drafts
+    assert s["mse_oracle"] <= min(s["mse_chosen"], s["mse_random"]) + 1e-12
+    assert s["chosen_minus_random"]["mean"] == pytest.approx(s["mse_chosen"] - s["mse_random"], rel=1e-4, abs=1e-9)
+    for key in ("chosen_minus_random", "chosen_minus_oracle", "spearman_ppl_vs_error"):
+        lo, hi = s[key]["ci95"]
+        assert lo <= s[key]["mean"] <= hi, key
     for name in ("record", "train", "eval_adv", "eval_diffusion"):
         assert name in report["commands"]
     assert "lerobot-train" in report["commands"]["train"] and "lerobot-eval" in report["commands"]["eval_adv"]
     cap = report["plan"]["eval_episode_length"]
     assert f"--env.episode_length={cap}" in report["commands"]["eval_adv"] and cap < 500
     md = (out / "report.md").read_text()
-    assert "| adv |" in md and "| diffusion |" in md and "report.png" in md
+    assert "| adv |" in md and "| diffusion |" in md and "report.png" in md and "chosen - random" in md
     assert f"after {cap} steps" in md  # the report says which episode cap its success rates were taken with
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()

@@ -4,7 +4,7 @@
 2. train ADVLA with the built-in `tiny` backbone with `lerobot-train` (all episodes but the held-out ones);
 3. evaluate the checkpoint with `lerobot-eval` in the simulator in `adv` mode and in `diffusion` mode on the
    same weights;
-4. analyze the verifier on the held-out episodes (perplexity and error of chosen vs rejected drafts);
+4. analyze the verifier on the held-out episodes (chosen - random draft error, oracle gap, rank correlation);
 5. write `report.md`, `report.json` and `report.png`, with the exact commands to reproduce every step.
 
 `advla-demo --quick` is the CI-sized run (a few minutes); the default run takes about 20 minutes on 2 cores.

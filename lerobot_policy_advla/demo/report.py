@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
+
+import torch
 
 
 def _plot(result: dict, path: Path) -> None:
@@ -23,21 +26,27 @@ def _plot(result: dict, path: Path) -> None:
     cap = result["plan"].get("eval_episode_length", 500)
     axes[0].set_title(f"lerobot-eval {result['plan']['task']}\n{n} episode(s) per mode (<= {cap} steps), same weights")
 
-    v = result["verifier"]
-    axes[1].hist([v["perplexity_rejected"], v["perplexity_chosen"]], bins=30, label=["rejected", "chosen"],
-                 color=["tab:gray", "tab:blue"], density=True)
-    axes[1].set_xlabel("perplexity of the draft's action text")
-    axes[1].set_ylabel("density")
-    axes[1].set_title(f"verifier on held-out frames (M={v['num_drafts']})")
+    v, s = result["verifier"], result["verifier"]["summary"]
+    err = torch.tensor(v["error"])  # (frames, M)
+    diff = err[torch.arange(err.shape[0]), torch.tensor(v["chosen"])] - err.mean(1)  # chosen - random, per frame
+    d = s["chosen_minus_random"]
+    axes[1].hist(diff.numpy(), bins=30, color="tab:blue")
+    axes[1].axvline(0, color="black", lw=1)
+    axes[1].axvline(d["mean"], color="tab:red", label=f"mean {d['mean']:+.4f}")
+    axes[1].axvspan(*d["ci95"], color="tab:red", alpha=0.2, label="95% bootstrap CI")
+    axes[1].set_xlabel("MSE chosen - MSE random, per frame (< 0: verification helps)")
+    axes[1].set_ylabel("frames")
+    axes[1].set_title(f"verifier on {s['frames']} held-out frames (M={s['num_drafts']})")
     axes[1].legend()
 
-    s = v["summary"]
-    labels = ["chosen", "random draft", "rejected", "oracle"]
-    values = [s["mse_chosen"], s["mse_random_draft"], s["mse_rejected"], s["mse_oracle"]]
-    bars = axes[2].bar(labels, values, color=["tab:blue", "tab:orange", "tab:gray", "tab:green"])
-    axes[2].bar_label(bars, fmt="%.3f")
+    labels = ["chosen", "random", "oracle"]
+    values = [s["mse_chosen"], s["mse_random"], s["mse_oracle"]]
+    bars = axes[2].bar(labels, values, color=["tab:blue", "tab:orange", "tab:green"])
+    axes[2].bar_label(bars, fmt="%.4f")
     axes[2].set_ylabel("MSE to the recorded chunk (normalized)")
-    axes[2].set_title("draft error by how it was picked")
+    rho = s["spearman_ppl_vs_error"]
+    axes[2].set_title(f"draft error by how it was picked\nSpearman perplexity~error {rho['mean']:+.2f} "
+                      f"[{rho['ci95'][0]:+.2f}, {rho['ci95'][1]:+.2f}]")
 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -48,6 +57,11 @@ def _every(rows: list, n: int) -> list:
     """About n rows spread over `rows`, always with the last one (and never twice)."""
     picked = rows[:: max(1, len(rows) // n)]
     return picked + rows[-1:] if rows and picked[-1] is not rows[-1] else picked
+
+
+def _ci_row(x: dict, fmt: str) -> str:
+    """'value | [lo, hi]' of a {"mean", "ci95"} statistic: the value beside its own interval."""
+    return f"{x['mean']:{fmt}} | [{x['ci95'][0]:{fmt}}, {x['ci95'][1]:{fmt}}]"
 
 
 def _markdown(result: dict, plot_name: str) -> str:
@@ -69,19 +83,22 @@ def _markdown(result: dict, plot_name: str) -> str:
         "(`--env.type=advla_metaworld`; LeRobot's own MetaWorld env always allows 500, so a policy that succeeds "
         "later than the cap counts as a failure here). Seeds start at the eval seed, disjoint from the recorded ones.",
         "",
-        f"Verifier on {s['frames']} held-out frames, M={s['num_drafts']} drafts each "
-        f"(MSE in normalized action units):",
+        f"Verifier on {s['frames']} held-out frames, M={s['num_drafts']} drafts each (MSE in normalized action "
+        "units). Random = the expected error of a uniformly random draft: the mean over the frame's M drafts. "
+        "Differences are paired per frame, with 95% bootstrap intervals over frames (frames of one episode are "
+        "correlated: with few held-out episodes the intervals are optimistic). The chosen draft's perplexity is "
+        "the lowest of its M by construction of argmin, so perplexities are not compared.",
         "",
-        "| quantity | value |",
-        "|---|---|",
-        f"| median perplexity, chosen draft | {s['median_ppl_chosen']:.3f} |",
-        f"| median perplexity, rejected drafts | {s['median_ppl_rejected']:.3f} |",
-        f"| MSE chosen | {s['mse_chosen']:.4f} |",
-        f"| MSE random draft | {s['mse_random_draft']:.4f} |",
-        f"| MSE rejected | {s['mse_rejected']:.4f} |",
-        f"| MSE oracle (best of M) | {s['mse_oracle']:.4f} |",
-        f"| chosen beats a random draft | {100 * s['chosen_better_than_random_rate']:.0f}% of frames |",
-        f"| rank correlation perplexity vs error (per frame) | {s['spearman_ppl_vs_error']:.3f} |",
+        "| quantity | value | 95% CI |",
+        "|---|---|---|",
+        f"| MSE chosen / random / oracle (best of M) | {s['mse_chosen']:.4f} / {s['mse_random']:.4f} / "
+        f"{s['mse_oracle']:.4f} | |",
+        f"| chosen - random (< 0: verification helps) | {_ci_row(s['chosen_minus_random'], '+.4f')} |",
+        f"| oracle gap: chosen - oracle | {_ci_row(s['chosen_minus_oracle'], '+.4f')} |",
+        f"| chosen beats random | {100 * s['chosen_beats_random_rate']:.0f}% of frames | |",
+        f"| rank correlation perplexity vs error (Spearman, mean over frames) | "
+        f"{_ci_row(s['spearman_ppl_vs_error'], '+.3f')} |",
+        *(["", f"_{result['verifier']['note']}_"] if result["verifier"].get("note") else []),
         "",
         "## Training",
         "",
@@ -108,9 +125,46 @@ def _markdown(result: dict, plot_name: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def upgrade_legacy_verifier(v: dict) -> dict:
+    """A report.json `verifier` section of the old format (chosen / rejected lists) in the current format.
+
+    The old format kept, per frame, the chosen draft's perplexity and error and those of the M-1 others in draft
+    order; the chosen draft's index was not stored. Every statistic reported is invariant to the order of a frame's
+    drafts, so the chosen draft is put first (index 0). The old `error_random` (draft 0) is dropped: random is
+    the mean over the M drafts.
+    """
+    from .verifier_analysis import VerifierStats
+
+    M, k = v["num_drafts"], v["num_drafts"] - 1
+    rows = range(v["frames"])
+    stats = VerifierStats(
+        frames=v["frames"], num_drafts=M,
+        perplexity=[[v["perplexity_chosen"][i], *v["perplexity_rejected"][i * k : (i + 1) * k]] for i in rows],
+        error=[[v["error_chosen"][i], *v["error_rejected"][i * k : (i + 1) * k]] for i in rows],
+        chosen=[0] * v["frames"],
+    )
+    note = ("Converted from the demo run's per-frame lists (chosen / rejected drafts) by "
+            "`python -m lerobot_policy_advla.demo.report`; the drafts were not re-run.")
+    return {**stats.to_dict(), "note": note}
+
+
 def write_report(result: dict, out: Path) -> dict[str, Path]:
     paths = {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "report.png"}
     paths["json"].write_text(json.dumps(result, indent=2))
     _plot(result, paths["plot"])
     paths["markdown"].write_text(_markdown(result, paths["plot"].name))
     return paths
+
+
+def main(argv=None) -> int:
+    """Re-render report.md / report.png (and report.json, upgraded to the current format) from a report.json."""
+    path = Path((argv or sys.argv[1:])[0])
+    result = json.loads(path.read_text())
+    if "perplexity_chosen" in result["verifier"]:
+        result["verifier"] = upgrade_legacy_verifier(result["verifier"])
+    write_report(result, path.parent)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,8 +1,17 @@
-"""What the verifier does on held-out data: perplexity and error of the chosen draft against the rejected ones.
+"""What the verifier does on held-out data: does the draft it picks have a lower error than a random draft?
 
 For held-out frames of a dataset, the trained policy drafts M chunks and verifies them (exactly the `adv` path
 of `predict_action_chunk`). Each draft's error is its mean squared distance to the recorded chunk in normalized
-action units (padded steps excluded). This is the evidence behind "the verifier rejects bad drafts".
+action units (padded steps excluded).
+
+"The chosen draft has a lower perplexity than the rejected ones" is true by construction of argmin, so it is not
+reported. What is reported, per frame and then over frames:
+- random: the expected error of a uniformly random draft, i.e. the mean error over the frame's M drafts (the one
+  definition of "random" in this report);
+- chosen - random, paired per frame, with a 95% bootstrap interval over frames (< 0: verification helps);
+- the oracle gap chosen - oracle (oracle = the frame's lowest-error draft): what a perfect verifier would gain;
+- the mean per-frame Spearman rank correlation of perplexity with error (> 0: lower perplexity, lower error).
+Frames of one episode are correlated, so with few held-out episodes the intervals are optimistic.
 """
 
 from __future__ import annotations
@@ -12,37 +21,19 @@ from pathlib import Path
 
 import torch
 
+BOOTSTRAP_SAMPLES = 2000
+
 
 @dataclass
 class VerifierStats:
     frames: int
     num_drafts: int
-    perplexity_chosen: list[float]  # one per frame
-    perplexity_rejected: list[float]  # (M - 1) per frame
-    error_chosen: list[float]
-    error_rejected: list[float]
-    error_oracle: list[float]  # the lowest-error draft of each frame
-    error_random: list[float]  # draft 0 (drafts are i.i.d., so this is a uniformly random draft)
-    spearman_ppl_vs_error: float  # per-frame rank correlation of draft perplexity with draft error, averaged
+    perplexity: list[list[float]]  # (frames, M) perplexity of each draft's text
+    error: list[list[float]]  # (frames, M) MSE of each draft to the recorded chunk
+    chosen: list[int]  # (frames,) the draft the policy executed (argmin perplexity)
 
-    def summary(self) -> dict[str, float]:
-        def mean(x):
-            return float(sum(x) / max(len(x), 1))
-
-        return {
-            "frames": self.frames,
-            "num_drafts": self.num_drafts,
-            "median_ppl_chosen": float(torch.tensor(self.perplexity_chosen).median()),
-            "median_ppl_rejected": float(torch.tensor(self.perplexity_rejected).median()),
-            "mse_chosen": mean(self.error_chosen),
-            "mse_random_draft": mean(self.error_random),
-            "mse_rejected": mean(self.error_rejected),
-            "mse_oracle": mean(self.error_oracle),
-            "chosen_better_than_random_rate": mean(
-                [float(c < r) for c, r in zip(self.error_chosen, self.error_random, strict=True)]
-            ),
-            "spearman_ppl_vs_error": self.spearman_ppl_vs_error,
-        }
+    def summary(self) -> dict[str, float | list[float]]:
+        return selection_summary(torch.tensor(self.perplexity), torch.tensor(self.error), torch.tensor(self.chosen))
 
     def to_dict(self) -> dict:
         return {**asdict(self), "summary": self.summary()}
@@ -56,6 +47,37 @@ def spearman(a: torch.Tensor, b: torch.Tensor) -> float:
     ra, rb = _rank(a.flatten()), _rank(b.flatten())
     ra, rb = ra - ra.mean(), rb - rb.mean()
     return float((ra * rb).sum() / (ra.norm() * rb.norm()).clamp_min(1e-12))
+
+
+def bootstrap_mean_ci(x: torch.Tensor, *, samples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> list[float]:
+    """95% percentile bootstrap interval of the mean of x (N,), resampling the N frames."""
+    g = torch.Generator().manual_seed(seed)
+    means = x.double()[torch.randint(0, x.numel(), (samples, x.numel()), generator=g)].mean(1)
+    return [float(means.quantile(0.025)), float(means.quantile(0.975))]
+
+
+def _mean_ci(x: torch.Tensor) -> dict[str, float | list[float]]:
+    return {"mean": float(x.double().mean()), "ci95": bootstrap_mean_ci(x)}
+
+
+def selection_summary(perplexity: torch.Tensor, error: torch.Tensor, chosen: torch.Tensor) -> dict:
+    """Per-frame selection statistics over frames. perplexity, error (N, M); chosen (N,) the executed draft."""
+    rows = torch.arange(error.shape[0])
+    err_chosen = error[rows, chosen]
+    err_random = error.mean(1)  # expected error of a uniformly random draft
+    err_oracle = error.min(1).values
+    rho = torch.tensor([spearman(p, e) for p, e in zip(perplexity, error, strict=True)])
+    return {
+        "frames": int(error.shape[0]),
+        "num_drafts": int(error.shape[1]),
+        "mse_chosen": float(err_chosen.mean()),
+        "mse_random": float(err_random.mean()),
+        "mse_oracle": float(err_oracle.mean()),
+        "chosen_minus_random": _mean_ci(err_chosen - err_random),
+        "chosen_minus_oracle": _mean_ci(err_chosen - err_oracle),
+        "chosen_beats_random_rate": float((err_chosen < err_random).double().mean()),
+        "spearman_ppl_vs_error": _mean_ci(rho),
+    }
 
 
 @torch.no_grad()
@@ -87,8 +109,7 @@ def analyze_verifier(
     stride = max(1, len(ds) // max_frames)
     indices = list(range(0, len(ds), stride))[:max_frames]
     gen = torch.Generator().manual_seed(seed)
-    chosen_ppl, rejected_ppl, err_c, err_r, err_o, err_rand = [], [], [], [], [], []
-    rank_corr = []
+    ppl_rows, err_rows, chosen = [], [], []
     for start in range(0, len(indices), batch_size):
         items = [ds[i] for i in indices[start : start + batch_size]]
         batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
@@ -100,19 +121,7 @@ def analyze_verifier(
         target = batch["action"][:, None]  # (B, 1, H, A) normalized
         valid = (~batch["action_is_pad"])[:, None, :, None].float()  # (B, 1, H, 1)
         err = ((out.drafts - target).pow(2) * valid).sum((2, 3)) / (valid.sum((2, 3)) * target.shape[-1])  # (B, M)
-        ppl = torch.exp(-out.scores)  # (B, M)
-        for b in range(err.shape[0]):
-            c = int(out.chosen[b])
-            others = [m for m in range(num_drafts) if m != c]
-            chosen_ppl.append(float(ppl[b, c]))
-            rejected_ppl.extend(float(ppl[b, m]) for m in others)
-            err_c.append(float(err[b, c]))
-            err_r.extend(float(err[b, m]) for m in others)
-            err_o.append(float(err[b].min()))
-            err_rand.append(float(err[b, 0]))
-            rank_corr.append(spearman(ppl[b], err[b]))
-    return VerifierStats(
-        frames=len(err_c), num_drafts=num_drafts, perplexity_chosen=chosen_ppl, perplexity_rejected=rejected_ppl,
-        error_chosen=err_c, error_rejected=err_r, error_oracle=err_o, error_random=err_rand,
-        spearman_ppl_vs_error=float(sum(rank_corr) / max(len(rank_corr), 1)),
-    )
+        ppl_rows += torch.exp(-out.scores).tolist()
+        err_rows += err.tolist()
+        chosen += out.chosen.tolist()
+    return VerifierStats(frames=len(chosen), num_drafts=num_drafts, perplexity=ppl_rows, error=err_rows, chosen=chosen)
