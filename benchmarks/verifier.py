@@ -15,8 +15,10 @@ Ablations (all in one pass over the frames, one prefill per batch):
    the clean one at a random position; the rate at which the verifier picks the clean one, per sigma. Clean =
    the recorded chunk (`ground_truth`) and, separately, the model's own first draft (`draft`). Chance = 1/M.
 2. K-th best: error when executing the K-th best draft by perplexity, K = 1..M.
-3. selection: argmin-perplexity draft against a uniformly random draft (its expectation: the mean over the M
-   drafts) and against the oracle (lowest-error) draft; paired bootstrap interval of the difference.
+3. selection: argmin-perplexity draft against random and against the oracle (lowest-error) draft; paired
+   bootstrap interval of each difference; the mean per-frame Spearman correlation of perplexity with error, with
+   its own bootstrap interval. Random is the expected error of a uniformly random draft, i.e. the mean error over
+   the frame's M drafts (the only "random" baseline reported).
 4. codec: the same metrics for --compare-checkpoint (e.g. trained with `--policy.action_codec=bins`, VLA-0 style
    per-step integers) side by side.
 5. language sensitivity: the instruction replaced by another task's (--swap-instruction; default: another task of
@@ -128,7 +130,6 @@ class Records:
 
     scores: list = field(default_factory=list)  # (B, M) mean log-prob of each draft
     errors: list = field(default_factory=list)  # (B, M)
-    random_index: list = field(default_factory=list)  # (B,)
     picked_clean: dict = field(default_factory=dict)  # (source, sigma) -> list of (B,) bool
     swap_scores: list = field(default_factory=list)  # (B, M) same drafts, swapped instruction
     gt_score: list = field(default_factory=list)  # (B,)
@@ -183,7 +184,6 @@ def measure_batch(policy, pre, raw: dict, swap_task: str, args, gen: torch.Gener
     drafts = model.draft(prefix, M, noise=noise)  # (B, M, H, A)
     rec.scores.append(model.verify(prefix, drafts).cpu())
     rec.errors.append(chunk_error(drafts, target, is_pad).cpu())
-    rec.random_index.append(torch.randint(0, M, (B,), generator=gen))
     held = hold(target, is_pad)
     noise_robustness(model, prefix, held, M, args.sigmas, gen, rec, "ground_truth")
     noise_robustness(model, prefix, drafts[:, 0], M, args.sigmas, gen, rec, "draft")
@@ -212,11 +212,16 @@ def _paired(a: np.ndarray, b: np.ndarray) -> dict:
     return {"mean_diff": float(d.mean()), "ci95": [lo, hi], "rate_lower": float((d < 0).mean()), "n": int(d.size)}
 
 
-def _spearman_rows(x: np.ndarray, y: np.ndarray) -> float:
+def _spearman_per_row(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman correlation of x[i] with y[i] for every row with variation in both (rows without it are left out)."""
     from scipy.stats import spearmanr
 
-    vals = [spearmanr(a, b).statistic for a, b in zip(x, y, strict=True) if np.ptp(a) > 0 and np.ptp(b) > 0]
-    return float(np.mean(vals)) if vals else float("nan")
+    return np.array([spearmanr(a, b).statistic for a, b in zip(x, y, strict=True) if np.ptp(a) > 0 and np.ptp(b) > 0])
+
+
+def _spearman_rows(x: np.ndarray, y: np.ndarray) -> float:
+    vals = _spearman_per_row(x, y)
+    return float(np.mean(vals)) if vals.size else float("nan")
 
 
 def summarize(rec: Records, args) -> dict:
@@ -224,8 +229,8 @@ def summarize(rec: Records, args) -> dict:
     n, M = scores.shape
     order = np.argsort(-scores, axis=1, kind="stable")  # best (highest log-prob) first, as select_drafts
     ranked = np.take_along_axis(errors, order, axis=1)  # (N, M): error of the K-th best draft
-    argmin_err, random_err = ranked[:, 0], errors[np.arange(n), rec.array("random_index")]
-    expected_random, oracle = errors.mean(1), errors.min(1)
+    argmin_err = ranked[:, 0]
+    random, oracle = errors.mean(1), errors.min(1)  # random: the expected error of a uniformly random draft
     kth = [common.mean_ci(ranked[:, k]) for k in range(M)]
     noise = {}
     for (source, sigma), picks in sorted(rec.picked_clean.items()):
@@ -244,12 +249,10 @@ def summarize(rec: Records, args) -> dict:
             np.arange(M)[None].astype(float), np.array([[k["mean"] for k in kth]])),
             "last_minus_first": _paired(ranked[:, -1], ranked[:, 0])},
         "selection": {
-            "argmin": common.mean_ci(argmin_err), "random_draft": common.mean_ci(random_err),
-            "expected_random": common.mean_ci(expected_random), "oracle": common.mean_ci(oracle),
-            "argmin_minus_expected_random": _paired(argmin_err, expected_random),
-            "argmin_minus_random_draft": _paired(argmin_err, random_err),
+            "argmin": common.mean_ci(argmin_err), "random": common.mean_ci(random), "oracle": common.mean_ci(oracle),
+            "argmin_minus_random": _paired(argmin_err, random),
             "argmin_minus_oracle": _paired(argmin_err, oracle),
-            "spearman_ppl_vs_error": _spearman_rows(-scores, errors),
+            "spearman_ppl_vs_error": common.mean_ci(_spearman_per_row(-scores, errors)),
         },
         "language": {
             "swap_instruction": args.swap_task,
@@ -281,8 +284,10 @@ def codec_row(res: dict, sigma: float = 0.5) -> dict:
     sel = res["selection"]
     return {"action_codec": res["action_codec"], "checkpoint": res["checkpoint"],
             f"pick_rate_sigma{sigma}": gt.get(sigma, {}).get("pick_rate"),
-            "argmin_minus_expected_random": sel["argmin_minus_expected_random"]["mean_diff"],
-            "argmin_mse": sel["argmin"]["mean"], "spearman_ppl_vs_error": sel["spearman_ppl_vs_error"]}
+            "argmin_minus_random": sel["argmin_minus_random"]["mean_diff"],
+            "argmin_minus_random_ci95": sel["argmin_minus_random"]["ci95"],
+            "argmin_mse": sel["argmin"]["mean"], "spearman_ppl_vs_error": sel["spearman_ppl_vs_error"]["mean"],
+            "spearman_ppl_vs_error_ci95": sel["spearman_ppl_vs_error"]["ci95"]}
 
 
 def targets(res: dict) -> dict:
@@ -292,13 +297,13 @@ def targets(res: dict) -> dict:
     if 0.5 in gt:
         out["clean_pick_rate_sigma0.5"] = {"value": gt[0.5]["pick_rate"], "ci95": gt[0.5]["ci95"], "target": ">= 0.9",
                                            "met": gt[0.5]["pick_rate"] >= 0.9}
-    d = sel["argmin_minus_expected_random"]
-    out["argmin_below_random"] = {"value": d["mean_diff"], "ci95": d["ci95"], "target": "< 0 with the interval",
+    d = sel["argmin_minus_random"]
+    out["argmin_below_random"] = {"value": d["mean_diff"], "ci95": d["ci95"], "quantity": "MSE argmin - random",
+                                  "target": "< 0 with the interval",
                                   "met": d["ci95"][1] < 0}
-    r = kth["last_minus_first"]
-    out["error_rises_with_K"] = {"value": kth["spearman_K_vs_mean_error"], "last_minus_first": r["mean_diff"],
-                                 "ci95": r["ci95"], "target": "K=M error above K=1 with the interval",
-                                 "met": r["ci95"][0] > 0}
+    r = kth["last_minus_first"]  # the value and the interval are both MSE(K=M) - MSE(K=1), paired per frame
+    out["error_rises_with_K"] = {"value": r["mean_diff"], "ci95": r["ci95"], "quantity": "MSE(K=M) - MSE(K=1)",
+                                 "target": "> 0 with the interval", "met": r["ci95"][0] > 0}
     return out
 
 
@@ -331,16 +336,16 @@ def plot(result: dict, path: Path) -> Path:
     ax[0, 1].errorbar(ks, m, yerr=[m - ci[:, 0], ci[:, 1] - m], marker="o", capsize=3)
     ax[0, 1].set(xlabel="K (K-th best draft by perplexity)", ylabel="MSE to the recorded chunk", title="K-th best")
     sel = main["selection"]
-    names = ["argmin", "random_draft", "expected_random", "oracle"]
+    names = ["argmin", "random", "oracle"]
     vals = np.array([sel[n]["mean"] for n in names])
     cis = np.array([sel[n]["ci95"] for n in names])
     ax[0, 2].bar(names, vals, yerr=[vals - cis[:, 0], cis[:, 1] - vals], capsize=4,
-                 color=["tab:blue", "tab:orange", "tab:gray", "tab:green"])
+                 color=["tab:blue", "tab:orange", "tab:green"])
     ax[0, 2].set(ylabel="MSE to the recorded chunk", title="selection rule")
     pf = main["per_frame"]
     ax[1, 0].scatter(-np.asarray(pf["scores"]).ravel(), np.asarray(pf["errors"]).ravel(), s=6, alpha=0.4)
     ax[1, 0].set(xlabel="log-perplexity of the draft's text", ylabel="draft MSE",
-                 title=f"perplexity vs error (Spearman {sel['spearman_ppl_vs_error']:.2f})")
+                 title=f"perplexity vs error (per-frame Spearman {sel['spearman_ppl_vs_error']['mean']:.2f})")
     gt, gts = -np.asarray(pf["gt_score"]), -np.asarray(pf["gt_score_swap"])
     ax[1, 1].scatter(gt, gts, s=8)
     lim = [min(gt.min(), gts.min()), max(gt.max(), gts.max())]
@@ -353,8 +358,8 @@ def plot(result: dict, path: Path) -> Path:
         labels = [c["action_codec"] for c in codecs]
         ax[1, 2].bar(np.arange(len(codecs)) - 0.2, [c["pick_rate_sigma0.5"] for c in codecs], 0.4,
                      label="clean picked at sigma 0.5")
-        ax[1, 2].bar(np.arange(len(codecs)) + 0.2, [-c["argmin_minus_expected_random"] for c in codecs], 0.4,
-                     label="MSE gain over a random draft")
+        ax[1, 2].bar(np.arange(len(codecs)) + 0.2, [-c["argmin_minus_random"] for c in codecs], 0.4,
+                     label="MSE gain over random (mean of the M drafts)")
         ax[1, 2].set_xticks(np.arange(len(codecs)), labels)
         ax[1, 2].legend()
         ax[1, 2].set_title("codec ablation")
@@ -414,14 +419,20 @@ def render_markdown(result: dict) -> str:
     rows = [[r["sigma"], r["pick_rate"], _ci(r["ci95"]), r["n"]]
             for r in main["noise_robustness"]["ground_truth"]]
     sel = main["selection"]
-    sel_rows = [[n, sel[n]["mean"], _ci(sel[n]["ci95"])]
-                for n in ("argmin", "random_draft", "expected_random", "oracle")]
+    sel_rows = [[n, sel[n]["mean"], _ci(sel[n]["ci95"])] for n in ("argmin", "random", "oracle")]
+    sel_rows += [["argmin - random (paired)", sel["argmin_minus_random"]["mean_diff"],
+                  _ci(sel["argmin_minus_random"]["ci95"])],
+                 ["argmin - oracle (paired)", sel["argmin_minus_oracle"]["mean_diff"],
+                  _ci(sel["argmin_minus_oracle"]["ci95"])],
+                 ["Spearman perplexity vs error (mean per frame)", sel["spearman_ppl_vs_error"]["mean"],
+                  _ci(sel["spearman_ppl_vs_error"]["ci95"])]]
     kth = [[k + 1, r["mean"], _ci(r["ci95"])] for k, r in enumerate(main["kth_best"]["mse"])]
     lang = main["language"]
-    trows = [[name, v["value"], _ci(v["ci95"]) if "ci95" in v else "", v["target"], "yes" if v["met"] else "no"]
-             for name, v in t.items()]
-    codec = [[c["action_codec"], c["pick_rate_sigma0.5"], c["argmin_minus_expected_random"], c["argmin_mse"],
-              c["spearman_ppl_vs_error"]] for c in result["codec_ablation"]]
+    trows = [[name, v.get("quantity", ""), v["value"], _ci(v["ci95"]) if "ci95" in v else "", v["target"],
+              "yes" if v["met"] else "no"] for name, v in t.items()]
+    codec = [[c["action_codec"], c["pick_rate_sigma0.5"], c["argmin_minus_random"], _ci(c["argmin_minus_random_ci95"]),
+              c["argmin_mse"], c["spearman_ppl_vs_error"], _ci(c["spearman_ppl_vs_error_ci95"])]
+             for c in result["codec_ablation"]]
     return "\n".join([
         f"# Verifier ablations ({main['frames']} held-out frames, M={main['num_drafts']})",
         "",
@@ -434,13 +445,17 @@ def render_markdown(result: dict) -> str:
         "",
         common.markdown_table(["sigma", "clean picked", "95% CI", "n"], rows),
         "",
-        "Selection (MSE to the recorded chunk, normalized units):",
+        "Selection (MSE to the recorded chunk, normalized units). Random = the expected error of a uniformly random "
+        "draft: the mean over the frame's M drafts. Each value sits beside its own 95% bootstrap interval over frames:",
         "",
         common.markdown_table(["rule", "MSE", "95% CI"], sel_rows),
         "",
         "K-th best:",
         "",
         common.markdown_table(["K", "MSE", "95% CI"], kth),
+        "",
+        f"Spearman of K with the mean MSE of the K-th best (a rank correlation of the M means above; no interval): "
+        f"{main['kth_best']['spearman_K_vs_mean_error']:.3g}.",
         "",
         f"Language swap to \"{lang['swap_instruction']}\" (same images and state): the chosen draft changes in "
         f"{lang['chosen_changed_rate']:.1%} of frames; log-perplexity of the recorded chunk "
@@ -450,10 +465,10 @@ def render_markdown(result: dict) -> str:
         "",
         "Codec ablation:",
         "",
-        common.markdown_table(["codec", "clean picked @0.5", "argmin - random MSE", "argmin MSE", "Spearman ppl~err"],
-                              codec),
+        common.markdown_table(["codec", "clean picked @0.5", "argmin - random MSE", "95% CI", "argmin MSE",
+                               "Spearman ppl~err", "95% CI"], codec),
         "",
-        common.markdown_table(["target", "value", "95% CI", "threshold", "met"], trows),
+        common.markdown_table(["target", "quantity", "value", "95% CI", "threshold", "met"], trows),
         "",
     ])
 

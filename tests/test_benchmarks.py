@@ -280,8 +280,18 @@ def test_verifier_ablations_smoke(checkpoints, tmp_path):
     kth = [k["mean"] for k in main["kth_best"]["mse"]]
     sel = main["selection"]
     assert len(kth) == M and kth[0] == pytest.approx(sel["argmin"]["mean"])
-    assert sel["oracle"]["mean"] <= min(kth) + 1e-9 and sel["oracle"]["mean"] <= sel["expected_random"]["mean"]
-    assert sel["expected_random"]["mean"] == pytest.approx(sum(kth) / M)  # every draft is some K-th best
+    assert sel["oracle"]["mean"] <= min(kth) + 1e-9 and sel["oracle"]["mean"] <= sel["random"]["mean"]
+    assert sel["random"]["mean"] == pytest.approx(sum(kth) / M)  # random = mean over the M drafts
+    assert not {"random_draft", "expected_random"} & set(sel)  # one "random" baseline
+    # every number printed beside an interval is the interval's own estimate (a Spearman value once sat beside the
+    # interval of an MSE difference): a paired mean lies inside its percentile-bootstrap interval
+    for name, v in res["targets"].items():
+        if "ci95" in v:
+            assert v["ci95"][0] <= v["value"] <= v["ci95"][1], (name, v)
+    for key in ("argmin_minus_random", "argmin_minus_oracle"):
+        assert sel[key]["ci95"][0] <= sel[key]["mean_diff"] <= sel[key]["ci95"][1], key
+    rho = sel["spearman_ppl_vs_error"]
+    assert rho["ci95"][0] <= rho["mean"] <= rho["ci95"][1] or rho["n"] == 0
     assert 0 <= main["language"]["chosen_changed_rate"] <= 1 and main["language"]["swap_instruction"]
     assert [c["action_codec"] for c in res["codec_ablation"]] == ["textual_fast", "bins"]
     assert set(res["targets"]) == {"clean_pick_rate_sigma0.5", "argmin_below_random", "error_rises_with_K"}
