@@ -224,14 +224,30 @@ def _spearman_rows(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.mean(vals)) if vals.size else float("nan")
 
 
-def summarize(rec: Records, args) -> dict:
-    scores, errors = rec.array("scores"), rec.array("errors")  # (N, M)
-    n, M = scores.shape
+def selection_stats(scores: np.ndarray, errors: np.ndarray) -> dict:
+    """`kth_best` and `selection` from the per-frame scores and errors (N, M) of the drafts."""
+    M = scores.shape[1]
     order = np.argsort(-scores, axis=1, kind="stable")  # best (highest log-prob) first, as select_drafts
     ranked = np.take_along_axis(errors, order, axis=1)  # (N, M): error of the K-th best draft
     argmin_err = ranked[:, 0]
     random, oracle = errors.mean(1), errors.min(1)  # random: the expected error of a uniformly random draft
     kth = [common.mean_ci(ranked[:, k]) for k in range(M)]
+    return {
+        "kth_best": {"mse": kth, "spearman_K_vs_mean_error": _spearman_rows(
+            np.arange(M)[None].astype(float), np.array([[k["mean"] for k in kth]])),
+            "last_minus_first": _paired(ranked[:, -1], ranked[:, 0])},
+        "selection": {
+            "argmin": common.mean_ci(argmin_err), "random": common.mean_ci(random), "oracle": common.mean_ci(oracle),
+            "argmin_minus_random": _paired(argmin_err, random),
+            "argmin_minus_oracle": _paired(argmin_err, oracle),
+            "spearman_ppl_vs_error": common.mean_ci(_spearman_per_row(-scores, errors)),
+        },
+    }
+
+
+def summarize(rec: Records, args) -> dict:
+    scores, errors = rec.array("scores"), rec.array("errors")  # (N, M)
+    n, M = scores.shape
     noise = {}
     for (source, sigma), picks in sorted(rec.picked_clean.items()):
         hits = torch.cat(picks).numpy()
@@ -245,15 +261,7 @@ def summarize(rec: Records, args) -> dict:
         "frames": n,
         "num_drafts": M,
         "noise_robustness": {"chance": 1.0 / M, **noise},
-        "kth_best": {"mse": kth, "spearman_K_vs_mean_error": _spearman_rows(
-            np.arange(M)[None].astype(float), np.array([[k["mean"] for k in kth]])),
-            "last_minus_first": _paired(ranked[:, -1], ranked[:, 0])},
-        "selection": {
-            "argmin": common.mean_ci(argmin_err), "random": common.mean_ci(random), "oracle": common.mean_ci(oracle),
-            "argmin_minus_random": _paired(argmin_err, random),
-            "argmin_minus_oracle": _paired(argmin_err, oracle),
-            "spearman_ppl_vs_error": common.mean_ci(_spearman_per_row(-scores, errors)),
-        },
+        **selection_stats(scores, errors),
         "language": {
             "swap_instruction": args.swap_task,
             "chosen_changed_rate": float((swap_scores.argmax(1) != scores.argmax(1)).mean()),
@@ -440,6 +448,7 @@ def render_markdown(result: dict) -> str:
         "",
         f"Machine: {common.machine_line(result['machine'])}.",
         "",
+        *([f"{result['rerendered']}.", ""] if result.get("rerendered") else []),
         "Noise robustness (clean = the recorded chunk among M-1 noisy copies; chance = 1/M; at sigma = 0 all M are "
         "identical, a chance check):",
         "",
@@ -492,8 +501,30 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def rerender(path: Path) -> dict:
+    """A result .json written by an earlier version, its selection statistics recomputed from its own per-frame
+    scores and errors (same drafts, nothing re-run); the noise and language ablations are kept as recorded."""
+    result = json.loads(Path(path).read_text())
+    runs = [result["main"], *([result["compare"]] if "compare" in result else [])]
+    for res in runs:
+        pf = res["per_frame"]
+        res.update(selection_stats(np.asarray(pf["scores"], np.float32), np.asarray(pf["errors"], np.float32)))
+    result["targets"] = targets(result["main"])
+    result["codec_ablation"] = [codec_row(res) for res in runs]
+    result["rerendered"] = f"selection statistics recomputed from per_frame by: python benchmarks/verifier.py " \
+                           f"--rerender {path}"
+    return result
+
+
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--rerender"]:  # python benchmarks/verifier.py --rerender <result.json>
+        path = Path(argv[1])
+        result = rerender(path)
+        plot(result, path.with_suffix(".png"))
+        common.write_outputs(path.with_suffix(""), result, render_markdown(result))
+        return 0
     args = parse_args(argv)
     result = run(args)
     out = args.out or common.RESULTS_DIR / "verifier"

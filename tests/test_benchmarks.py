@@ -292,6 +292,9 @@ def test_verifier_ablations_smoke(checkpoints, tmp_path):
         assert sel[key]["ci95"][0] <= sel[key]["mean_diff"] <= sel[key]["ci95"][1], key
     rho = sel["spearman_ppl_vs_error"]
     assert rho["ci95"][0] <= rho["mean"] <= rho["ci95"][1] or rho["n"] == 0
+    verifier.main(["--rerender", str(stem.with_suffix(".json"))])  # from per_frame alone: the same statistics
+    again = _read(stem)
+    assert again["main"]["selection"] == main["selection"] and again["targets"] == res["targets"]
     assert 0 <= main["language"]["chosen_changed_rate"] <= 1 and main["language"]["swap_instruction"]
     assert [c["action_codec"] for c in res["codec_ablation"]] == ["textual_fast", "bins"]
     assert set(res["targets"]) == {"clean_pick_rate_sigma0.5", "argmin_below_random", "error_rises_with_K"}
