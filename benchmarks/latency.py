@@ -354,7 +354,8 @@ def model_sizes(policy, smolvla) -> dict:
                      "vocab": policy.model.backbone.vocab_size}}
     for name, (p, _, _) in smolvla.items():
         out[name] = {"params": common.count_params(p), "param_mb": common.param_mb(p),
-                     "expert_params": common.count_params(p.model.vlm_with_expert.lm_expert)}
+                     "expert_params": common.count_params(p.model.vlm_with_expert.lm_expert),
+                     "vocab": int(p.model.vlm_with_expert.vlm.config.text_config.vocab_size)}
     return out
 
 
@@ -440,9 +441,13 @@ def targets(result: dict, args) -> dict:
     if adv8:
         r = adv8 / _median(rows, "diffusion")
         out["adv_M8_over_diffusion"] = {"value": r, "target": "<= 1.3 (GPU, smolvlm2-500m)", "met": r <= 1.3}
+        sizes = result["model_sizes"]
         for name in [n for n in rows if n.startswith("smolvla") and "preprocessor" not in n]:
             r = adv8 / _median(rows, name)
-            out[f"adv_M8_over_{name}"] = {"value": r, "target": "<= 1.0 (GPU, smolvlm2-500m)", "met": r <= 1.0}
+            va, vs = sizes["advla"]["vocab"], sizes[name].get("vocab")
+            matched = "vocabulary matched" if va == vs else f"vocabulary NOT matched: {va} vs {vs}, a detail only"
+            out[f"adv_M8_over_{name}"] = {"value": r, "target": f"<= 1.0 (GPU, smolvlm2-500m; {matched})",
+                                          "met": r <= 1.0, "vocab_matched": va == vs}
     ms = [m for m in args.drafts if f"adv M={m}" in rows]
     if len(ms) >= 2:
         ys = [_median(rows, f"adv M={m}") for m in ms]
@@ -499,7 +504,8 @@ def render_markdown(result: dict) -> str:
         "",
         common.markdown_table(["target / ratio", "value", "threshold / detail", "met"], trows),
         "",
-        "Model sizes: " + "; ".join(f"{k}: {v['params'] / 1e6:.2f} M params" for k, v in result["model_sizes"].items()),
+        "Model sizes: " + "; ".join(f"{k}: {v['params'] / 1e6:.2f} M params, vocabulary {v.get('vocab', '?')}"
+                                    for k, v in result["model_sizes"].items()),
         "",
     ])
 
