@@ -120,8 +120,13 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
     res = _read(stem)
     _check_machine(res["machine"])
     rows = res["rows"]
-    assert {"adv M=1", "adv M=8", "diffusion", "ar", "smolvla 10 steps", "adv M=8 (before)"} <= set(rows)
+    assert {"adv M=1", "adv M=8", "diffusion", "ar (with fallback)", "ar (pure)", "smolvla 10 steps",
+            "adv M=8 (before)"} <= set(rows)
+    assert "ar" not in rows  # never an `ar` latency without its fallback rate
     assert any(name.startswith("ar@T=") for name in rows)
+    fb, pure = rows["ar (with fallback)"], rows["ar (pure)"]
+    assert fb["ar_calls"] == 2 and fb["total"]["n"] == 2 and fb["ar_fallback_rate"] == pure["ar_fallback_rate"]
+    assert pure["total"]["n"] == 2 - fb["ar_fallback_calls"]  # pure = the timed calls without fallback
     for M in (1, 8):
         row = rows[f"adv M={M}"]
         phases = sum(row["phases"][p]["median_ms"] for p in ("prefill", "draft", "render", "verify", "select"))
@@ -130,7 +135,9 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
         # the LM-forward floor is the body plus the head: never below the body alone
         assert row["verify_over_lm_forward"] <= row["verify_over_floor"]
     t = res["targets"]
-    assert {"verify_over_lm_forward_M8", "ar_over_adv_M8", "adv_M8_over_diffusion", "latency_vs_M"} <= set(t)
+    assert {"verify_over_lm_forward_M8", "ar (with fallback)_over_adv_M8", "adv_M8_over_diffusion",
+            "latency_vs_M"} <= set(t)
+    assert "ar fallback" in t["ar (with fallback)_over_adv_M8"]["target"]
     assert t["verify_over_lm_forward_M8"]["met"] == (t["verify_over_lm_forward_M8"]["value"] <= 1.2)
     assert res["model_sizes"]["advla"]["params"] > 0 and res["model_sizes"]["smolvla 10 steps"]["params"] > 0
     assert "| adv M=8 |" in stem.with_suffix(".md").read_text()
@@ -273,8 +280,21 @@ def test_verifier_ablations_smoke(checkpoints, tmp_path):
     kth = [k["mean"] for k in main["kth_best"]["mse"]]
     sel = main["selection"]
     assert len(kth) == M and kth[0] == pytest.approx(sel["argmin"]["mean"])
-    assert sel["oracle"]["mean"] <= min(kth) + 1e-9 and sel["oracle"]["mean"] <= sel["expected_random"]["mean"]
-    assert sel["expected_random"]["mean"] == pytest.approx(sum(kth) / M)  # every draft is some K-th best
+    assert sel["oracle"]["mean"] <= min(kth) + 1e-9 and sel["oracle"]["mean"] <= sel["random"]["mean"]
+    assert sel["random"]["mean"] == pytest.approx(sum(kth) / M)  # random = mean over the M drafts
+    assert not {"random_draft", "expected_random"} & set(sel)  # one "random" baseline
+    # every number printed beside an interval is the interval's own estimate (a Spearman value once sat beside the
+    # interval of an MSE difference): a paired mean lies inside its percentile-bootstrap interval
+    for name, v in res["targets"].items():
+        if "ci95" in v:
+            assert v["ci95"][0] <= v["value"] <= v["ci95"][1], (name, v)
+    for key in ("argmin_minus_random", "argmin_minus_oracle"):
+        assert sel[key]["ci95"][0] <= sel[key]["mean_diff"] <= sel[key]["ci95"][1], key
+    rho = sel["spearman_ppl_vs_error"]
+    assert rho["ci95"][0] <= rho["mean"] <= rho["ci95"][1] or rho["n"] == 0
+    verifier.main(["--rerender", str(stem.with_suffix(".json"))])  # from per_frame alone: the same statistics
+    again = _read(stem)
+    assert again["main"]["selection"] == main["selection"] and again["targets"] == res["targets"]
     assert 0 <= main["language"]["chosen_changed_rate"] <= 1 and main["language"]["swap_instruction"]
     assert [c["action_codec"] for c in res["codec_ablation"]] == ["textual_fast", "bins"]
     assert set(res["targets"]) == {"clean_pick_rate_sigma0.5", "argmin_below_random", "error_rises_with_K"}
@@ -324,11 +344,19 @@ def test_sim_success_smoke(metaworld_checkpoint, tmp_path):
     sim_success.main(["--checkpoint", str(metaworld_checkpoint), "--episodes", "1", "--max-steps", "4",
                       "--out", str(stem)])
     res = _read(stem)
-    assert set(res["modes"]) == {"adv", "diffusion", "ar"}
-    for mode, row in res["modes"].items():
-        assert row["episodes"] == 1 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1, mode
+    assert set(res["modes"]) == {"adv", "diffusion", "ar (with fallback)", "ar (pure)"}
+    for mode in ("adv", "diffusion", "ar"):
         assert res["per_task"]["button-press-topdown-v3"][mode]["seeds"] == [1000]  # same seed for every mode
-    assert set(res["paired_differences"]) == {"adv_minus_diffusion", "adv_minus_ar"}
+    for mode, row in res["modes"].items():
+        if row["episodes"]:
+            assert row["episodes"] == 1 and 0 <= row["ci95"][0] <= row["success_rate"] <= row["ci95"][1] <= 1, mode
+    ar_run = res["per_task"]["button-press-topdown-v3"]["ar"]
+    assert ar_run["ar_chunks"][0] >= 1 and 0 <= ar_run["ar_fallbacks"][0] <= ar_run["ar_chunks"][0]
+    fb, pure = res["modes"]["ar (with fallback)"], res["modes"]["ar (pure)"]
+    assert fb["ar_fallback_rate"] == pytest.approx(ar_run["ar_fallbacks"][0] / ar_run["ar_chunks"][0])
+    assert pure["episodes"] == int(ar_run["ar_fallbacks"][0] == 0) == fb["pure_episodes"]
+    assert set(res["paired_differences"]) == {"adv_minus_diffusion", "adv_minus_ar", "adv_minus_ar_pure"}
+    assert "| ar (pure) |" in stem.with_suffix(".md").read_text()
     check = res["renderer_check"][0]
     assert check["renderer"] == "fast" and check["mean_abs_diff_255"] < 5  # fast frames ~ default frames
 
