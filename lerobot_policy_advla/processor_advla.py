@@ -12,9 +12,11 @@ text inside the model (the training loss and the verifier share one code path).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
@@ -214,13 +216,56 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
         return features
 
 
+_QUANTILE_KEYS = {"QUANTILES": ("q01", "q99"), "QUANTILE10": ("q10", "q90")}
+logger = logging.getLogger(__name__)
+
+
+def widen_degenerate_quantiles(stats: dict | None, config: ADVLAConfig) -> dict | None:
+    """Stats whose quantile range collapsed to a point on a dimension that does vary get min/max there instead.
+
+    LeRobot aggregates a dataset's quantiles as the frame-weighted mean of per-episode quantiles. A dimension
+    that is constant within each episode but differs between episodes (a gripper held open in one task and
+    closed in another) then gets q01 == q99 (e.g. both 0.22 for episodes at -1 and +1), and the quantile
+    normalizer divides by its 1e-8 epsilon: the values become ~1e8, training losses ~1e15, silently. For such
+    dimensions (quantile range <= 1e-6 while max - min > 1e-6) the range is taken from min/max, with one warning
+    line; a dimension that is truly constant (min == max) is left as it is. Returns a new dict (or None).
+    """
+    if stats is None:
+        return None
+    features = {**config.input_features, **config.output_features}
+    out = dict(stats)
+    for key, feature in features.items():
+        mode = config.normalization_mapping.get(getattr(feature.type, "value", str(feature.type)))
+        keys = _QUANTILE_KEYS.get(getattr(mode, "value", str(mode)))
+        s = stats.get(key)
+        if keys is None or s is None or not all(k in s for k in (*keys, "min", "max")):
+            continue
+        lo, hi, mn, mx = (np.asarray(torch.as_tensor(s[k]).double()) for k in (*keys, "min", "max"))
+        bad = (hi - lo <= 1e-6) & (mx - mn > 1e-6)
+        if not bad.any():
+            continue
+        dims = np.flatnonzero(bad).tolist()
+        logger.warning(
+            "%s: %s..%s collapse to one value on dimension(s) %s although the data spans min..max there (LeRobot "
+            "averages per-episode quantiles; a dimension constant per episode does this); normalizing those "
+            "dimension(s) by min/max instead.", key, keys[0], keys[1], dims,
+        )
+        fixed = dict(s)
+        for k, replacement in zip(keys, (mn, mx), strict=True):
+            like = torch.as_tensor(s[k])
+            value = torch.as_tensor(np.where(bad, replacement, np.asarray(like.double())), dtype=like.dtype)
+            fixed[k] = value.numpy() if isinstance(s[k], np.ndarray) else value
+        out[key] = fixed
+    return out
+
+
 def make_advla_pre_post_processors(
     config: ADVLAConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
     dataset_meta=None,
 ) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
     """LeRobot's processor factory for `--policy.type=advla`."""
-    steps = make_default_policy_processor_steps(config, dataset_stats)
+    steps = make_default_policy_processor_steps(config, widen_degenerate_quantiles(dataset_stats, config))
     # Always present (pass-through when disabled) so every checkpoint's pipeline has the same shape.
     to_relative, to_absolute = make_relative_action_steps(
         enabled=config.action_frame == "chunk_relative", n_action_steps=config.n_action_steps
