@@ -220,6 +220,16 @@ def consensus(drafts: np.ndarray) -> np.ndarray:
     return -d2.sum(-1) / max(M - 1, 1)
 
 
+def _one_hot_choice(score: np.ndarray, drafts: np.ndarray) -> np.ndarray:
+    """The policy's own `select_drafts(..., "verified_consensus")` as a score: 1 for the chosen draft, else 0."""
+    from lerobot_policy_advla.verifier import select_drafts
+
+    idx = select_drafts(torch.from_numpy(score), "verified_consensus", drafts=torch.from_numpy(drafts)).index.numpy()
+    out = np.zeros_like(score)
+    out[np.arange(score.shape[0]), idx] = 1.0
+    return out
+
+
 def _zscore(x: np.ndarray) -> np.ndarray:
     sd = x.std(1, keepdims=True)
     return (x - x.mean(1, keepdims=True)) / np.where(sd > 0, sd, 1.0)
@@ -239,8 +249,8 @@ def rule_scores(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
     cons = consensus(a["drafts"])
     s["consensus (no VLM)"] = cons
-    top = s["mean (paper)"] >= np.median(s["mean (paper)"], axis=1, keepdims=True)
-    s["mean top-half, then consensus"] = np.where(top, cons, -np.inf)
+    s["verified_consensus (mean)"] = _one_hot_choice(s["mean (paper)"], a["drafts"])
+    s["verified_consensus (sum)"] = _one_hot_choice(s["sum"], a["drafts"])
     s["z(mean) + z(consensus)"] = _zscore(s["mean (paper)"]) + _zscore(cons)
     s["z(sum) + z(consensus)"] = _zscore(s["sum"]) + _zscore(cons)
     valid = a["ar_valid"][:, None]
@@ -276,7 +286,8 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
             "minus_random": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": cluster_ci(d, a["episode"]),
             "beats_random_rate": float((d < 0).mean()),
             "share_of_oracle_gap": float(-d.mean() / max((expected_random - oracle).mean(), 1e-12)),
-            "rank_corr_with_error": -_spearman(score, errors),  # > 0: a higher score goes with a lower error
+            # > 0: a higher score goes with a lower error (n/a for rules that only name the chosen draft)
+            "rank_corr_with_error": float("nan") if np.isin(score, (0.0, 1.0)).all() else -_spearman(score, errors),
         }
     mean_score = rows and rule_scores(a)["mean (paper)"]
     flat = a["drafts"].reshape(N, M, -1)
@@ -300,7 +311,28 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
         "draft_spread_mean": float(spread.mean()), "oracle_gap_mean": float((expected_random - oracle).mean()),
         "dimension_share_of_score_variance": dimension_shares(a),
         "per_task": per_task_mse(a),
+        "adaptive": adaptive_rows(a),
     }
+
+
+def adaptive_rows(a: dict[str, np.ndarray], m0: int = 2, rule: str = "mean (paper)") -> list[dict]:
+    """Adaptive M replayed on the same drafts: stop after m0 when their spread <= tau (execute draft 0), else
+    verify all M with `rule`. Per tau: share stopped, drafts per chunk, MSE against fixed M with a paired CI."""
+    errors = a["errors"]
+    N, M = errors.shape
+    spread = -consensus(a["drafts"][:, :m0]).mean(1)  # = verifier.draft_spread of the first m0 drafts
+    fixed = errors[np.arange(N), np.argmax(rule_scores(a)[rule], axis=1)]
+    rows = []
+    for q in (0.5, 0.67, 0.8, 0.9):
+        tau = float(np.quantile(spread, q))
+        stop = spread <= tau
+        err = np.where(stop, errors[:, 0], fixed)
+        d = err - fixed
+        rows.append({"quantile": q, "tau": tau, "stopped": float(stop.mean()),
+                     "drafts_per_chunk": float(m0 * stop.mean() + M * (1 - stop.mean())),
+                     "mse": float(err.mean()), "mse_fixed_M": float(fixed.mean()), "minus_fixed": float(d.mean()),
+                     "ci95_episodes": cluster_ci(d, a["episode"])})
+    return rows
 
 
 def dimension_shares(a: dict[str, np.ndarray]) -> list[float]:
@@ -382,11 +414,8 @@ def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict
         for name, overrides in variants.items():
             for k, v in overrides.items():
                 setattr(policy.config, k, v)
-            counter = _ArCounter(policy)
-            res = sim_success.evaluate(policy, procs, vec_env, policy.config.inference_mode, args.sim_episodes,
-                                       args.sim_start_seed)
-            res["ar_chunks"], res["ar_fallback_chunks"] = counter.close()
-            per_task[task][name] = res
+            per_task[task][name] = sim_success.evaluate(policy, procs, vec_env, policy.config.inference_mode,
+                                                        args.sim_episodes, args.sim_start_seed)
             for k, v in saved.items():
                 setattr(policy.config, k, v)
         vec_env.close()
@@ -395,37 +424,19 @@ def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict
         succ = [s for t in TASKS for s in per_task[t][name]["successes"]]
         flat[name] = succ
         lo, hi = common.wilson_interval(sum(succ), len(succ))
-        ar_chunks = sum(per_task[t][name]["ar_chunks"] for t in TASKS)
-        fallback = sum(per_task[t][name]["ar_fallback_chunks"] for t in TASKS)
         modes[name] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
                        "episodes": len(succ), "wall_s": sum(per_task[t][name]["wall_s"] for t in TASKS),
-                       "overrides": variants[name], "ar_chunks": ar_chunks, "ar_fallback_chunks": fallback,
-                       "ar_fallback_rate": fallback / ar_chunks if ar_chunks else None}
+                       "overrides": variants[name]}
+        if "ar_chunks" in per_task[TASKS[0]][name]:  # ar: chunks whose invalid text ran a flow draft instead
+            chunks = [c for t in TASKS for c in per_task[t][name]["ar_chunks"]]
+            falls = [f for t in TASKS for f in per_task[t][name]["ar_fallbacks"]]
+            pure = [s for s, f in zip(succ, falls, strict=True) if f == 0]
+            modes[name].update(ar_chunks=sum(chunks), ar_fallback_chunks=sum(falls),
+                               ar_fallback_rate=sum(falls) / max(sum(chunks), 1),
+                               pure_episodes=len(pure), pure_successes=int(sum(pure)))
     diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
              for a in variants for b in variants if a != b and b in ("diffusion", "adv") and a != "diffusion"}
     return {"checkpoint": str(checkpoint), "modes": modes, "paired_differences": diffs, "per_task": per_task}
-
-
-class _ArCounter:
-    """Counts `ar` chunks and those whose text was invalid (executed as a flow draft: the fallback)."""
-
-    def __init__(self, policy):
-        self.policy, self.chunks, self.fallback = policy, 0, 0
-        self._orig = policy.predict_action_chunk
-
-        def counted(*a, **kw):
-            out = self._orig(*a, **kw)
-            valid = policy.last_diagnostics.get("ar_valid")
-            if valid is not None:
-                self.chunks += len(valid)
-                self.fallback += sum(not v for v in valid)
-            return out
-
-        policy.predict_action_chunk = counted
-
-    def close(self) -> tuple[int, int]:
-        del self.policy.predict_action_chunk  # back to the class method
-        return self.chunks, self.fallback
 
 
 def stage_sim(out: Path, args) -> dict:
@@ -504,15 +515,27 @@ def render_markdown(result: dict) -> str:
                   "What the paper's score tracks (rank correlation with the score / with the error): " + "; ".join(
                       f"{k} {v['score_mean']:+.2f} / {v['error']:+.2f}" for k, v in h["score_drivers_rank_corr"].items())
                   + ". Share of the across-draft score variance per action dimension: "
-                  + ", ".join(f"{100 * x:.0f}%" for x in h["dimension_share_of_score_variance"]) + ".", ""]
+                  + ", ".join(f"{100 * x:.0f}%" for x in h["dimension_share_of_score_variance"]) + ".", "",
+                  "Adaptive M replayed on these drafts (2 first; stop when their mean pairwise squared distance <= "
+                  "tau, tau at a quantile of this checkpoint's spreads):", "",
+                  common.markdown_table(["tau (quantile)", "stopped", "drafts/chunk", "MSE", "fixed M", "minus fixed",
+                                         "95% CI episodes"],
+                                        [[f"{r['tau']:.2e} ({r['quantile']:.2f})", f"{100 * r['stopped']:.0f}%",
+                                          f"{r['drafts_per_chunk']:.1f}", f"{r['mse']:.5f}", f"{r['mse_fixed_M']:.5f}",
+                                          f"{r['minus_fixed']:+.5f}", _ci(r["ci95_episodes"])]
+                                         for r in h["adaptive"]]), ""]
     if result.get("sim"):
         lines += ["## Simulation, same weights, same (task, seed) episodes", ""]
         rows = []
         for step, s in result["sim"].items():
             for mode, r in s["modes"].items():
+                fb = ("" if r.get("ar_chunks") is None else
+                      f"{100 * r['ar_fallback_rate']:.0f}% of {r['ar_chunks']} chunks fell back to a flow draft; "
+                      f"episodes without fallback: {r['pure_successes']}/{r['pure_episodes']}")
                 rows.append([step, mode, f"{100 * r['success_rate']:.0f}%", _ci([100 * x for x in r["ci95"]], 0),
-                             f"{r['successes']}/{r['episodes']}"])
-        lines += [common.markdown_table(["steps", "mode", "success", "95% CI (Wilson)", "successes"], rows), ""]
+                             f"{r['successes']}/{r['episodes']}", fb])
+        lines += [common.markdown_table(["steps", "variant", "success", "95% CI (Wilson)", "successes",
+                                         "ar fallback"], rows), ""]
         drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
                  for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
         lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
@@ -568,7 +591,7 @@ def parse_args(argv=None):
     p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
     p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(DEFAULT_BUDGETS))
     p.add_argument("--num-drafts", type=int, default=8)
-    p.add_argument("--max-frames", type=int, default=192)
+    p.add_argument("--max-frames", type=int, default=256)
     p.add_argument("--max-tokens", type=int, default=512, help="per-token arrays are padded to this length")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
@@ -591,14 +614,18 @@ def main(argv=None) -> int:
         stage_record(out)
     if args.stage in ("train", "all"):
         stage_train(out, args.steps, args.save_freq)
-    if args.stage in ("heldout", "sim", "report", "all"):
+    if args.stage == "sim":  # simulation only (its own JSON per budget); `report` assembles everything
+        stage_sim(out, args)
+    if args.stage in ("heldout", "report", "all"):
         info = common.machine_info("cpu")
         result = {"benchmark": "verification_sweep", "command": " ".join(["python", *sys.argv]), "machine": info,
                   "train_command": (out / "train_command.txt").read_text().strip()
                   if (out / "train_command.txt").exists() else " ".join(train_command(out)),
                   "heldout": stage_heldout(out, args)}
-        if args.stage in ("sim", "report", "all"):
-            result["sim"] = stage_sim(out, args) if args.stage != "report" or (out / "sim").exists() else {}
+        if args.stage == "all":
+            stage_sim(out, args)
+        if args.stage in ("report", "all"):
+            result["sim"] = {int(f.stem): json.loads(f.read_text()) for f in sorted((out / "sim").glob("*.json"))}
         common.finish_machine_info(info)
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))

@@ -527,7 +527,8 @@ class ADVLAModel(nn.Module):
 
     def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None) -> ADVLAOutput:
         scores = self.verify(prefix, drafts)  # (B, M)
-        sel = select_drafts(scores, self.config.selection, k=self.config.selection_k, generator=generator)
+        sel = select_drafts(scores, self.config.selection, k=self.config.selection_k, generator=generator,
+                            drafts=drafts)
         chosen = drafts[torch.arange(drafts.shape[0], device=drafts.device), sel.index]  # (B, H, A)
         M = drafts.shape[1]
         return ADVLAOutput(actions=chosen, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin,

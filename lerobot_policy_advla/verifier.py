@@ -67,13 +67,25 @@ class Selection:
     margin: Tensor  # (B,) score(best) - score(second best) in nats/token (0 when M == 1)
 
 
+def consensus_scores(drafts: Tensor) -> Tensor:
+    """How central each draft is among its sample's drafts: minus its mean squared distance to the others.
+
+    (B, M, H, A) -> (B, M), higher = closer to the rest (the medoid scores highest). Needs no model at all.
+    """
+    M = drafts.shape[1]
+    return -pairwise_sq_distances(drafts).sum(-1) / max(M - 1, 1)
+
+
 def select_drafts(
-    scores: Tensor, rule: str, *, k: int = 1, generator: torch.Generator | None = None
+    scores: Tensor, rule: str, *, k: int = 1, generator: torch.Generator | None = None,
+    drafts: Tensor | None = None,
 ) -> Selection:
     """Pick one draft per sample from scores (B, M) (higher score = lower perplexity).
 
     rule: ``argmin`` (lowest perplexity), ``kth`` (k-th lowest, k = 1 is argmin), ``random`` (uniform,
-    `generator` makes it reproducible), ``first`` (draft 0).
+    `generator` makes it reproducible), ``first`` (draft 0), ``verified_consensus`` (among the better half of
+    the drafts by perplexity, ceil(M/2) of them, the most central one by `consensus_scores`: the verifier
+    removes the bad drafts, the drafts' agreement picks among the rest; needs `drafts` (B, M, H, A)).
     """
     B, M = scores.shape
     order = torch.argsort(scores, dim=1, descending=True, stable=True)  # (B, M)
@@ -90,8 +102,17 @@ def select_drafts(
         index = torch.randint(0, M, (B,), generator=generator, device=gen_device).to(scores.device)
     elif rule == "first":
         index = torch.zeros(B, dtype=torch.long, device=scores.device)
+    elif rule == "verified_consensus":
+        if drafts is None or drafts.shape[:2] != scores.shape:
+            got = None if drafts is None else tuple(drafts.shape)
+            raise ValueError(f"rule='verified_consensus' needs the drafts (B, M, H, A) = ({B}, {M}, ...). Got {got}.")
+        keep = order[:, : (M + 1) // 2]  # (B, ceil(M/2)) the better half by perplexity
+        central = consensus_scores(drafts.gather(1, keep[..., None, None].expand(-1, -1, *drafts.shape[2:])))
+        index = keep.gather(1, central.argmax(1, keepdim=True)).squeeze(1)
     else:
-        raise ValueError(f"rule must be one of ['argmin', 'kth', 'random', 'first']. Got {rule!r}.")
+        raise ValueError(
+            f"rule must be one of ['argmin', 'kth', 'random', 'first', 'verified_consensus']. Got {rule!r}."
+        )
     return Selection(index=index, rank_order=order, margin=margin)
 
 

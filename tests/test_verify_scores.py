@@ -145,3 +145,23 @@ def test_adaptive_drafting_all_agree_skips_verification(sharp):
 def test_adaptive_drafts_outside_two_to_num_drafts_is_rejected(m0):
     with pytest.raises(ValueError, match="adaptive_drafts"):
         tiny_config(adaptive_drafts=m0, num_drafts=8)
+
+
+# ---- verified_consensus selection -------------------------------------------------------------------------------
+
+
+def test_verified_consensus_picks_the_most_central_of_the_better_half():
+    from lerobot_policy_advla.verifier import consensus_scores, select_drafts
+
+    # 6 drafts on a line: values 0, 1, 2, 3, 10, 11 (one sample, H = A = 1); the better half by score is the
+    # drafts at 0, 11 and 10 (indices 0, 5, 4)
+    drafts = torch.tensor([0.0, 1.0, 2.0, 3.0, 10.0, 11.0]).reshape(1, 6, 1, 1)
+    scores = torch.tensor([[5.0, 1.0, 0.0, 0.5, 3.0, 4.0]])
+    sel = select_drafts(scores, "verified_consensus", drafts=drafts)
+    assert sel.index.tolist() == [4]  # among 0, 11, 10 the value 10 is the most central
+    # mutation: consensus over all six drafts (ignoring the verifier) picks the value 3
+    assert int(consensus_scores(drafts).argmax()) == 3
+    # mutation: the verifier alone (argmin perplexity) picks 0
+    assert select_drafts(scores, "argmin").index.tolist() == [0]
+    with pytest.raises(ValueError, match="needs the drafts"):
+        select_drafts(scores, "verified_consensus")
