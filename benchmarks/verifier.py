@@ -73,14 +73,17 @@ def held_out_episodes(checkpoint: Path, total_episodes: int) -> list[int]:
 
 def load_frames(repo_id: str, root: Path, episodes: list[int], chunk_size: int, max_frames: int,
                 batch_size: int) -> list[dict]:
-    """Raw batches (before the preprocessor) of frames spread evenly over `episodes`, with action chunks."""
+    """Raw batches (before the preprocessor) of frames spread evenly over `episodes`, with action chunks.
+
+    `max_frames` indices evenly spaced over all frames of `episodes` (every frame if there are fewer), so
+    every episode contributes (a stride rounded down and then cut at `max_frames` kept only the first ones).
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     fps = LeRobotDataset(repo_id, root=root, episodes=episodes).fps
     ds = LeRobotDataset(repo_id, root=root, episodes=episodes,
                         delta_timestamps={"action": [i / fps for i in range(chunk_size)]})
-    stride = max(1, len(ds) // max_frames)
-    indices = list(range(0, len(ds), stride))[:max_frames]
+    indices = np.unique(np.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().astype(int)).tolist()
     batches = []
     for start in range(0, len(indices), batch_size):
         items = [ds[i] for i in indices[start : start + batch_size]]
