@@ -106,8 +106,8 @@ def analyze_verifier(
     meta_fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes).fps
     ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
                         delta_timestamps={"action": [i / meta_fps for i in range(cfg.chunk_size)]})
-    stride = max(1, len(ds) // max_frames)
-    indices = list(range(0, len(ds), stride))[:max_frames]
+    # evenly spaced over all frames, so every held-out episode contributes (not the first ones only)
+    indices = torch.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().long().unique().tolist()
     gen = torch.Generator().manual_seed(seed)
     ppl_rows, err_rows, chosen = [], [], []
     for start in range(0, len(indices), batch_size):
