@@ -5,11 +5,14 @@ LeRobot; the model code (torch modules, transformers) is imported on first use o
 """
 
 from . import metaworld_env  # registers --env.type=advla_metaworld
+from . import video_backend
 from .configuration_advla import ADVLAConfig
 from .processor_advla import make_advla_pre_post_processors
 
 __all__ = ["ADVLAConfig", "ADVLAPolicy", "make_advla_pre_post_processors"]
 __version__ = "0.1.0"
+
+video_backend.install()  # LeRobot's torchcodec load failure: one line, not a 60-line traceback per dataset
 
 
 def __getattr__(name: str):
