@@ -470,18 +470,26 @@ class ADVLAPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, strict: bool = True, **kwargs):
+        from safetensors import SafetensorError
+
+        from .checkpoint_checks import check_is_advla_checkpoint, unreadable_weights_error
+
+        hub = {k: kwargs[k] for k in ("revision", "cache_dir", "force_download", "token", "local_files_only",
+                                      "proxies", "resume_download") if k in kwargs}
         if config is not None:  # built by a script (CLI overrides, env/dataset features): check it fits first
             from lerobot.configs.policies import PreTrainedConfig
 
             from .envs import check_checkpoint_fits
 
-            hub = {k: kwargs[k] for k in ("revision", "cache_dir", "force_download", "token", "local_files_only",
-                                          "proxies", "resume_download") if k in kwargs}
             saved = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
             check_checkpoint_fits(saved, config, str(pretrained_name_or_path))
+        else:
+            check_is_advla_checkpoint(pretrained_name_or_path, **hub)
         token = _BUILDING_FROM_CHECKPOINT.set(True)
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
+        except SafetensorError as e:
+            raise unreadable_weights_error(pretrained_name_or_path, e) from e
         finally:
             _BUILDING_FROM_CHECKPOINT.reset(token)
 
@@ -539,6 +547,9 @@ class ADVLAPolicy(PreTrainedPolicy):
         return out
 
     def _prompt(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        from .checkpoint_checks import check_processor_signature
+
+        check_processor_signature(batch, self.config)  # processors of another checkpoint: say so
         if OBS_LANGUAGE_TOKENS not in batch:
             raise KeyError(
                 f"The batch has no `{OBS_LANGUAGE_TOKENS}`: run it through the ADVLA preprocessor "

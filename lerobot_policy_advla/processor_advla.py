@@ -27,6 +27,7 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 
+from .checkpoint_checks import SIGNATURE_KEY, processor_signature
 from .configuration_advla import ADVLAConfig
 from .relative_actions import make_relative_action_steps
 from .envs import FeatureMismatchError, rename_map_hint
@@ -48,18 +49,37 @@ def format_prompt(task: str, state_bins: list[int] | None) -> str:
     return f"Task: {text}, State: {' '.join(map(str, state_bins))};\nAction: "
 
 
+def _check_finite(key: str, value: Any) -> None:
+    if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+        return  # uint8 images, or not a tensor yet (the other checks and steps speak to those)
+    bad = ~torch.isfinite(value)
+    if bad.any():
+        rows = torch.nonzero(bad.reshape(bad.shape[0], -1).any(1)).flatten().tolist() if bad.ndim > 1 else [0]
+        sample = value.reshape(-1)[bad.reshape(-1)][:4].tolist()
+        raise ValueError(
+            f"`{key}` holds {int(bad.sum())} non-finite value(s) of {value.numel()} (e.g. {sample}) in batch "
+            f"row(s) {rows[:8]}. Expected finite numbers: a NaN/inf {'state' if key == OBS_STATE else 'image'} "
+            "would be turned into a plausible prompt or image and give plausible-looking actions. Fix the source "
+            "(a sensor, driver or camera read that failed, an uninitialized buffer) or skip this frame."
+        )
+
+
 @ProcessorStepRegistry.register(name="advla_input_check_processor")
 @dataclass
 class ADVLAInputCheckProcessorStep(ProcessorStep):
     """Fails early, with the fix in the message, when a batch does not match the policy's features.
 
-    Checks that every camera and the state are present with the expected width, and that an `action` (when
-    present, i.e. in training) has the width of the action feature (and of its normalization stats).
+    Checks that every camera and the state are present with the expected width, that they hold only finite
+    numbers (a NaN state would otherwise be binned into the prompt as a plausible state and give plausible
+    actions), and that an `action` (when present, i.e. in training) has the width of the action feature (and of
+    its normalization stats). `signature` (`checkpoint_checks.processor_signature` of the policy these steps
+    were made for) travels with every batch, so the policy can refuse processors of another checkpoint.
     """
 
     image_keys: list[str] = field(default_factory=list)
     state_dim: int | None = None
     action_dim: int | None = None
+    signature: str | None = None
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         obs = transition.get(TransitionKey.OBSERVATION) or {}
@@ -83,16 +103,23 @@ class ADVLAInputCheckProcessorStep(ProcessorStep):
                     f"{self.state_dim}: the checkpoint was trained for another robot/env. Run it where the state is "
                     f"{self.state_dim}-D, or train a policy on data from this env."
                 )
+        for key in [*self.image_keys, *([OBS_STATE] if self.state_dim is not None else [])]:
+            _check_finite(key, obs[key])
         action = transition.get(TransitionKey.ACTION)
         if self.action_dim is not None and isinstance(action, torch.Tensor) and action.shape[-1] != self.action_dim:
             raise ValueError(
                 f"`action` has width {action.shape[-1]}, but the policy's action feature and normalization stats "
                 f"have width {self.action_dim}. Train a new policy on this dataset, or select matching dims."
             )
+        if self.signature is not None:
+            transition = transition.copy()
+            transition[TransitionKey.COMPLEMENTARY_DATA] = {
+                **(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}), SIGNATURE_KEY: self.signature}
         return transition
 
     def get_config(self) -> dict[str, Any]:
-        return {"image_keys": list(self.image_keys), "state_dim": self.state_dim, "action_dim": self.action_dim}
+        return {"image_keys": list(self.image_keys), "state_dim": self.state_dim, "action_dim": self.action_dim,
+                "signature": self.signature}
 
     def transform_features(self, features):
         return features
@@ -232,6 +259,7 @@ def make_advla_pre_post_processors(
             image_keys=list(config.image_features),
             state_dim=config.robot_state_feature.shape[0] if config.robot_state_feature else None,
             action_dim=config.action_feature.shape[0] if config.action_feature else None,
+            signature=processor_signature(config),
         ),
         to_relative,  # raw units, before the normalizer (its stats must be delta stats when enabled)
         steps.normalize,  # before the prompt: the state text is the normalized state in bins
