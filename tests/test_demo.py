@@ -40,5 +40,8 @@ def test_quick_demo_writes_a_complete_report(tmp_path):
     md = (out / "report.md").read_text()
     assert "| adv |" in md and "| diffusion |" in md and "report.png" in md
     assert f"after {cap} steps" in md  # the report says which episode cap its success rates were taken with
+    assert "## What this run shows" in md and "cannot show task success" in md  # a quick run's 0% is expected
+    h = report["heldout"]  # the signal a 150-step run does have: held-out chunk error vs a constant action
+    assert h["frames"] > 0 and 0 <= h["mse_best_constant"] <= h["mse_zero_action"] and math.isfinite(h["mse_policy"])
     assert (out / "report.png").stat().st_size > 10_000
     assert (out / "train" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").exists()

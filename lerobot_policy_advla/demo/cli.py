@@ -4,10 +4,14 @@
 2. train ADVLA with the built-in `tiny` backbone with `lerobot-train` (all episodes but the held-out ones);
 3. evaluate the checkpoint with `lerobot-eval` in the simulator in `adv` mode and in `diffusion` mode on the
    same weights;
-4. analyze the verifier on the held-out episodes (perplexity and error of chosen vs rejected drafts);
+4. analyze the verifier on the held-out episodes (perplexity and error of chosen vs rejected drafts) and the
+   policy's held-out chunk error against the best constant action (demo/heldout.py);
 5. write `report.md`, `report.json` and `report.png`, with the exact commands to reproduce every step.
 
-`advla-demo --quick` is the CI-sized run (a few minutes); the default run takes about 20 minutes on 2 cores.
+The default run takes about 30 minutes on a 2-core CPU (measured 26.5 and 33 min) and solves the task (5/5 in
+both modes in the committed report, docs/demo_report). `advla-demo --quick` (5 min on an idle 2-core CPU, 13
+under load) is the smoke run CI does: it shows the pipeline runs end to end and how far 150 training steps get
+on held-out chunks, but it is too short to solve the task (0% success is its expected result).
 """
 
 from __future__ import annotations
@@ -160,7 +164,8 @@ def read_eval(out: Path) -> dict:
 
 def parse_args(argv: list[str] | None) -> tuple[DemoPlan, Path, bool, Path | None]:
     p = argparse.ArgumentParser(prog="advla-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="CI-sized run: a few minutes")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run, 5-13 min on 2 cores: the pipeline end to end, too short to solve the task")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/advla_demo"))
     p.add_argument("--task", help="MetaWorld v3 task (default button-press-topdown-v3)")
     p.add_argument("--episodes", type=int)
@@ -196,12 +201,40 @@ def _reused_recording(root: Path, plan: DemoPlan) -> dict:
     return rec
 
 
+def what_this_run_shows(result: dict, quick: bool) -> list[str]:
+    """The report's opening lines: what the numbers below do and do not show (a quick run's 0% is expected)."""
+    from .heldout import describe
+
+    plan, ev = result["plan"], result["eval"]
+    rates = ", ".join(f"{m} {e['pc_success']:.0f}%" for m, e in ev.items())
+    n, cap = plan["eval_episodes"], plan["eval_episode_length"]
+    lines = ["## What this run shows", ""]
+    if quick:
+        lines += [
+            f"This is `advla-demo --quick`: {plan['steps']} training steps, {n} evaluation episode(s) of at most "
+            f"{cap} steps per mode. It shows that the whole pipeline runs end to end through LeRobot's tools "
+            "(recording, `lerobot-train`, `lerobot-eval` in both inference modes on the same weights, the "
+            "verifier analysis). It cannot show task success: the policy is far too short-trained to solve the "
+            f"task, so its success rates (here {rates}) are expected to be 0% and say nothing about adv vs "
+            f"diffusion. The default run (`advla-demo`, {DemoPlan().steps} steps, about 30 min) is the one that "
+            "measures success (5/5 in both modes in docs/demo_report/report.md).",
+            "",
+            f"What {plan['steps']} steps do learn: {describe(result['heldout'])}.",
+        ]
+    else:
+        held = describe(result["heldout"])
+        lines += [f"Success over {n} episode(s) per mode (<= {cap} steps): {rates}.", "", f"{held[0].upper()}{held[1:]}."]
+    return lines + [""]
+
+
 def main(argv: list[str] | None = None) -> int:
+    from .heldout import heldout_chunk_error
     from .metaworld_data import record_metaworld_dataset
     from .report import write_report
     from .verifier_analysis import analyze_verifier
 
     plan, out, quiet, reuse = parse_args(argv)
+    quick = plan.steps <= QUICK.steps  # --quick, or a plan cut as short
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"{out} exists and is not empty; pass a new --output-dir (nothing was overwritten).")
     out.mkdir(parents=True, exist_ok=True)
@@ -246,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     print(f"[4/4] verifier analysis on held-out episodes {plan.analysis_episodes}", flush=True)
     stats = analyze_verifier(checkpoint, dataset_root, repo_id, plan.analysis_episodes, num_drafts=plan.num_drafts)
+    heldout = heldout_chunk_error(checkpoint, dataset_root, repo_id, plan.analysis_episodes)
     timings["analysis_s"] = time.perf_counter() - t0
 
     result = {
@@ -254,16 +288,19 @@ def main(argv: list[str] | None = None) -> int:
         "losses": parse_losses(train_log, log_freq(plan)),
         "eval": evals,
         "verifier": stats.to_dict(),
+        "heldout": heldout,
         "timings_s": timings,
         "total_s": sum(timings.values()),
         "commands": commands,
         "checkpoint": str(checkpoint),
     }
+    result["summary_lines"] = what_this_run_shows(result, quick)
     paths = write_report(result, out)
     print(f"\nReport: {paths['markdown']}  (plot {paths['plot']}, data {paths['json']})")
     for mode, ev in evals.items():
         print(f"  {mode:9s} success {ev['pc_success']:.0f}% over {ev['n_episodes']} episode(s)")
-    print(f"  total {result['total_s'] / 60:.1f} min")
+    print(f"  total {result['total_s'] / 60:.1f} min\n")
+    print("\n".join(line for line in result["summary_lines"][2:] if line))
     return 0
 
 

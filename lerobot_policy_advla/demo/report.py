@@ -59,6 +59,7 @@ def _markdown(result: dict, plot_name: str) -> str:
         "",
         f"![report]({plot_name})",
         "",
+        *result.get("summary_lines", []),  # what the run shows and what it cannot (demo/cli.py)
         "## Results",
         "",
         "| inference mode | success | episodes | eval wall (s) |",
