@@ -16,6 +16,20 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 @pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """One tiny ADVLA checkpoint for the whole session: `lerobot-train` (30 steps, two cameras of different sizes)
+    on helpers.write_dataset's 4 episodes, episode 3 held out. Shared by the train-CLI, robustness and benchmark
+    tests instead of each training its own. Treat it as read-only (copy it before corrupting anything)."""
+    from helpers import TINY_TRAIN_STEPS, run_cli, tiny_train_args, write_dataset
+
+    root = tmp_path_factory.mktemp("tiny_checkpoint")
+    dataset = write_dataset(root / "ds", n_episodes=4, episode_len=24)
+    proc = run_cli(tiny_train_args(dataset, root / "out", TINY_TRAIN_STEPS), cwd=root)
+    ckpt = root / "out" / "checkpoints" / f"{TINY_TRAIN_STEPS:06d}" / "pretrained_model"
+    return {"root": root, "dataset": dataset, "ckpt": ckpt, "log": proc.stdout + proc.stderr}
+
+
+@pytest.fixture(scope="session")
 def smollm2_tokenizer(request, tmp_path_factory):
     """SmolLM2's byte-level BPE as a PreTrainedTokenizerFast (6-12 s the first time, then from pytest's cache).
 

@@ -98,6 +98,47 @@ def write_dataset(root: Path, *, n_episodes: int = 4, episode_len: int = 24, fps
     return root
 
 
+# The tiny lerobot-train recipe of the session checkpoint (conftest.py `tiny_checkpoint`) and test_train_cli.py.
+TINY_TRAIN_STEPS = 30
+TINY_TRAIN_EPISODES = [0, 1, 2]  # of write_dataset's 4: episode 3 is held out (tests/test_benchmarks.py reads it)
+TINY_TRAIN_POLICY = [
+    "--policy.chunk_size=8",
+    "--policy.n_action_steps=4",
+    "--policy.num_drafts=4",
+    "--policy.tiny_hidden_size=64",
+    "--policy.tiny_num_layers=2",
+    "--policy.tiny_image_size=32",
+    "--policy.expert_hidden_size=64",
+    "--policy.expert_num_layers=2",
+    "--policy.optimizer_lr=1e-3",
+    "--policy.scheduler_warmup_steps=5",
+]
+
+
+def tiny_train_args(dataset_root, output_dir, steps: int, extra=()) -> list[str]:
+    import json
+
+    return [
+        cli("lerobot-train"),
+        "--policy.type=advla",
+        "--policy.vlm_model_name=tiny",
+        "--policy.device=cpu",
+        "--dataset.repo_id=local/advla_tiny",
+        f"--dataset.root={dataset_root}",
+        f"--dataset.episodes={json.dumps(TINY_TRAIN_EPISODES)}",
+        f"--steps={steps}",
+        "--batch_size=4",
+        "--num_workers=0",
+        f"--save_freq={steps}",
+        "--log_freq=5",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
+        "--seed=1000",
+        *TINY_TRAIN_POLICY,
+        *extra,
+    ]
+
+
 def cli(name: str) -> str:
     """Path of a console script installed next to this interpreter (lerobot-train, lerobot-eval, ...)."""
     path = Path(sys.executable).parent / name

@@ -20,18 +20,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import TINY_OVERRIDES, cli, run_cli, write_dataset
+from helpers import TINY_OVERRIDES, TINY_TRAIN_EPISODES
 
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
-TRAIN_STEPS = 3
-EPISODES = 4  # the last one is held out
-SMALL_POLICY = [
-    "--policy.chunk_size=8", "--policy.n_action_steps=4", "--policy.num_drafts=4", "--policy.tiny_hidden_size=64",
-    "--policy.tiny_num_layers=2", "--policy.tiny_image_size=32", "--policy.expert_hidden_size=64",
-    "--policy.expert_num_layers=2",
-]
+TRAIN_STEPS = 3  # of the in-process bins sibling
+EPISODES = 4  # conftest.py's session checkpoint: lerobot-train on episodes 0-2, the last one held out
+assert TINY_TRAIN_EPISODES == list(range(EPISODES - 1))
 
 
 @pytest.fixture(scope="module")
@@ -43,17 +39,6 @@ def smolvlm_tokenizer_json(smollm2_tokenizer, tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("ADVLA_SMOLLM2_TOKENIZER_JSON", str(path))
         yield path
-
-
-def _train(dataset: Path, out: Path) -> Path:
-    run_cli([
-        cli("lerobot-train"), "--policy.type=advla", "--policy.vlm_model_name=tiny", "--policy.device=cpu",
-        "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}",
-        f"--dataset.episodes={json.dumps(list(range(EPISODES - 1)))}", f"--steps={TRAIN_STEPS}", "--batch_size=4",
-        "--num_workers=0", f"--save_freq={TRAIN_STEPS}", "--log_freq=1", f"--output_dir={out}",
-        "--wandb.enable=false", "--seed=0", *SMALL_POLICY,
-    ], cwd=out.parent)
-    return out / "checkpoints" / "last" / "pretrained_model"
 
 
 def _bins_sibling(ckpt: Path, dataset: Path, out: Path) -> Path:
@@ -92,10 +77,9 @@ def _bins_sibling(ckpt: Path, dataset: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
+def checkpoints(tiny_checkpoint, tmp_path_factory):
     root = tmp_path_factory.mktemp("bench_ckpt")
-    dataset = write_dataset(root / "ds", n_episodes=EPISODES, episode_len=16)
-    fast = _train(dataset, root / "fast")
+    dataset, fast = tiny_checkpoint["dataset"], tiny_checkpoint["ckpt"]  # the session's lerobot-train checkpoint
     return {"dataset": dataset, "fast": fast, "bins": _bins_sibling(fast, dataset, root / "bins")}
 
 

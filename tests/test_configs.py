@@ -113,6 +113,7 @@ def write_dataset(root: Path, repo_id: str, image_key: str, side: int, state_dim
     return root
 
 
+@pytest.mark.slow  # heavy tier: 55-74 s per config under load; lerobot-train itself is in test_train_cli.py
 @pytest.mark.parametrize("name", sorted(TINY))
 def test_tiny_config_trains_two_steps_through_lerobot_train(name, tmp_path):
     image_key, side, state_dim, action_dim = TINY[name]

@@ -350,6 +350,7 @@ def test_aloha_short_episode(tmp_path):
 MW_STEPS = 20
 
 
+@pytest.mark.slow  # heavy tier (37 s under load); lerobot-eval is in the fast suite through PushT and ALOHA
 def test_metaworld_capped_episode(tmp_path):
     """push-v3 through `--env.type=advla_metaworld` (LeRobot's MetaworldEnv config, `episode_length` honoured)."""
     from lerobot.envs.configs import MetaworldEnv

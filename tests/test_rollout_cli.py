@@ -191,14 +191,6 @@ def check_executed(actions: list[dict], *, min_count: int, max_count: int) -> np
     return a
 
 
-def test_sync_rollout_drives_the_arm(checkpoint, tmp_path):
-    duration = 3
-    actions, log = rollout(checkpoint, tmp_path, "--inference.type=sync", f"--duration={duration}")
-    # one action per tick; the timed loop may run late under load, never early
-    check_executed(actions, min_count=duration * ROLLOUT_FPS // 3, max_count=duration * ROLLOUT_FPS + 1)
-    assert "SyncInferenceEngine initialized" in log
-
-
 def test_rtc_rollout_guides_the_drafts(checkpoint, tmp_path):
     duration = 3
     actions, log = rollout(
@@ -226,6 +218,8 @@ def rollout_dataset(checkpoint, tmp_path_factory):
 
 
 def test_episodic_rollout_records_the_policy_actions(rollout_dataset):
+    """The sync engine driving the arm (the episodic strategy runs it) and the dataset it records."""
+    assert "SyncInferenceEngine initialized" in rollout_dataset["log"]
     ds = load_dataset("local/rollout_test", rollout_dataset["root"])
     cols = check_sim_dataset(ds, fps=ROLLOUT_FPS, episodes=2, max_frames=int(ROLLOUT_FPS * 1.5))
     # no teleop and no return-to-start moves: the arm executed exactly the recorded (policy) actions, in order

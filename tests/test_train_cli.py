@@ -9,56 +9,23 @@ import sys
 
 import pytest
 import torch
-from helpers import CAMERAS, cli, run_cli, write_dataset
+from helpers import CAMERAS, TINY_TRAIN_STEPS, tiny_train_args
 from safetensors.torch import load_file
 
-TRAIN_STEPS = 30
-SMALL_POLICY = [
-    "--policy.chunk_size=8",
-    "--policy.n_action_steps=4",
-    "--policy.num_drafts=4",
-    "--policy.tiny_hidden_size=64",
-    "--policy.tiny_num_layers=2",
-    "--policy.tiny_image_size=32",
-    "--policy.expert_hidden_size=64",
-    "--policy.expert_num_layers=2",
-    "--policy.optimizer_lr=1e-3",
-    "--policy.scheduler_warmup_steps=5",
-]
+TRAIN_STEPS = TINY_TRAIN_STEPS
 
 
 def train_args(dataset_root, output_dir, steps: int, extra=()) -> list[str]:
-    return [
-        cli("lerobot-train"),
-        "--policy.type=advla",
-        "--policy.vlm_model_name=tiny",
-        "--policy.device=cpu",
-        "--dataset.repo_id=local/advla_tiny",
-        f"--dataset.root={dataset_root}",
-        f"--steps={steps}",
-        "--batch_size=4",
-        "--num_workers=0",
-        f"--save_freq={steps}",
-        "--log_freq=5",
-        f"--output_dir={output_dir}",
-        "--wandb.enable=false",
-        "--seed=1000",
-        *SMALL_POLICY,
-        *extra,
-    ]
+    return tiny_train_args(dataset_root, output_dir, steps, extra)
 
 
 def logged_losses(text: str) -> list[float]:
     return [float(m) for m in re.findall(r"step:\S+ .*? loss:([0-9.]+)", text)]
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train")
-    dataset = write_dataset(root / "ds", n_episodes=4, episode_len=24)
-    proc = run_cli(train_args(dataset, root / "out", TRAIN_STEPS), cwd=root)
-    ckpt = root / "out" / "checkpoints" / f"{TRAIN_STEPS:06d}" / "pretrained_model"
-    return {"root": root, "dataset": dataset, "ckpt": ckpt, "log": proc.stdout + proc.stderr}
+@pytest.fixture
+def trained(tiny_checkpoint):
+    return tiny_checkpoint  # conftest.py: trained once per session
 
 
 def test_lerobot_train_runs_and_loss_goes_down(trained):

@@ -132,6 +132,7 @@ def resumed(dataset, tmp_path_factory):
     }
 
 
+@pytest.mark.slow  # heavy tier: three lerobot-train runs (74 s under load)
 def test_resume_continues_at_the_saved_step_with_the_same_lr_schedule_and_data(resumed):
     full, plain = resumed["full"], resumed["plain"]
     second_half = list(range(RESUME_MID + 1, RESUME_STEPS + 1))
@@ -147,6 +148,7 @@ def test_resume_continues_at_the_saved_step_with_the_same_lr_schedule_and_data(r
     assert state["step"] == RESUME_STEPS
 
 
+@pytest.mark.slow
 def test_resume_matches_the_uninterrupted_run_exactly_once_the_iterator_draw_is_neutralized(resumed):
     full, exact = resumed["full"], resumed["exact"]
     for step in range(RESUME_MID + 1, RESUME_STEPS + 1):
