@@ -39,7 +39,7 @@ def build_tiny_tokenizer() -> PreTrainedTokenizerFast:
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
     tok.decoder = decoders.ByteLevel()
     tok.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in SPECIAL_TOKENS])
-    return PreTrainedTokenizerFast(
+    fast = PreTrainedTokenizerFast(
         tokenizer_object=tok,
         pad_token=PAD,
         bos_token=BOS,
@@ -47,3 +47,9 @@ def build_tiny_tokenizer() -> PreTrainedTokenizerFast:
         unk_token=UNK,
         clean_up_tokenization_spaces=False,  # else decode would rewrite "a ." as "a."
     )
+    # No BPE word cache. With no merges it saves nothing, and with use_regex=False a whole action text is one
+    # "word": every new draft's text was cached (~5 KB each, up to 10,000 entries), so resident memory grew
+    # ~22 KB per `adv` chunk for ~2,500 chunks (benchmarks/memory_growth.py). Set on the wrapped tokenizer:
+    # PreTrainedTokenizerFast copies `tokenizer_object` through its JSON form, which drops `cache_capacity`.
+    fast.backend_tokenizer.model = models.BPE(vocab=vocab, merges=[], unk_token=UNK, cache_capacity=0)
+    return fast
