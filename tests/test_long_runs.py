@@ -11,6 +11,7 @@ import ctypes
 import ctypes.util
 import random
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -43,3 +44,17 @@ def test_tiny_tokenizer_does_not_keep_every_action_text_it_has_seen():
     grown = _rss_mb() - before
     assert grown < 5.0, f"resident memory grew {grown:.1f} MB over 8,000 action texts (a cache keeps them)"
     assert tok("12 -3 |", add_special_tokens=False)["input_ids"] == [53, 54, 36, 49, 55, 36, 128]  # unchanged
+
+
+def test_memory_growth_benchmark_smoke(tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import json
+
+    import memory_growth
+
+    stem = tmp_path / "mem"
+    assert memory_growth.main(["--calls", "40", "--every", "20", "--chunk-size", "4", "--n-action-steps", "4",
+                               "--out", str(stem)]) == 0
+    res = json.loads(stem.with_suffix(".json").read_text())
+    assert [s["call"] for s in res["samples"]] == [20, 40] and res["chunks"] == 10
+    assert res["machine"]["git_commit"] and "rss_growth_bytes_per_call_second_half" in res
