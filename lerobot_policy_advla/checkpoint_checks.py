@@ -36,7 +36,9 @@ def check_processor_signature(batch: dict, config: Any) -> None:
         raise ValueError(
             "This batch was prepared by the processors of another checkpoint. Expected processors saved with this "
             f"policy ({own}); received a batch from processors saved with ({seen}). Load both from the same folder: "
-            "make_pre_post_processors(policy.config, pretrained_path=<the policy's pretrained_model folder>)."
+            "make_pre_post_processors(policy.config, pretrained_path=<the policy's pretrained_model folder>). (A "
+            "--policy.* override of one of these fields at evaluation time gives the same mismatch: the saved "
+            "processors keep the training value, so set it at training time.)"
         )
 
 
