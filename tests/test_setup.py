@@ -45,7 +45,9 @@ def test_ci_finds_an_interpreter_without_pyenv_paths_or_says_what_to_install(tmp
     (fake_bin / "python3.12").unlink()
     (fake_bin / "python3.12").write_text("#!/bin/sh\nexit 127\n")  # a pyenv-style shim that does not run
     (fake_bin / "python3.12").chmod(0o755)
-    if any(Path(p, f"python3.{m}").exists() for p in ("/usr/bin", "/usr/local/bin", "/bin") for m in (12,)):
+    system = [Path(d, n) for d in ("/usr/bin", "/usr/local/bin", "/bin") for n in ("python3.12", "python3")]
+    if any(p.exists() and subprocess.run([p, "-c", "import sys; sys.exit(sys.version_info[:2] != (3, 12))"],
+                                         capture_output=True).returncode == 0 for p in system):
         pytest.skip("this machine has a system Python 3.12, so the 'nothing found' branch cannot be reached")
     missing = _ci_find_python(base)
     assert missing.returncode == 1, missing
