@@ -26,9 +26,10 @@ def test_ci_python_range_is_pyprojects_requires_python():
 
 
 def _ci_find_python(env: dict) -> subprocess.CompletedProcess:
-    """Run .ci/run's interpreter search (everything from PY_MIN to the error exit) on its own."""
+    """Run .ci/run's interpreter search (PY_MIN/PY_MAX, then py_ok() up to the error exit) on its own."""
     ci = (ROOT / ".ci" / "run").read_text()
-    search = ci[ci.index("PY_MIN="): ci.index('echo "python: $PY')]
+    limits = ci[ci.index("PY_MIN="): ci.index("PY_MAX=")] + ci[ci.index("PY_MAX="):].split("\n", 1)[0]
+    search = limits + "\n" + ci[ci.index("py_ok() {"): ci.index('echo "python: $PY')]
     return subprocess.run(["bash", "-c", f"set -uo pipefail\n{search}\necho \"$PY\""], env=env, text=True,
                           capture_output=True, timeout=60)
 
