@@ -6,7 +6,7 @@ The end-to-end `advla-demo --quick` run is in the heavy tier (tests/test_demo.py
 from __future__ import annotations
 
 import math
-import subprocess
+from pathlib import Path
 
 from helpers import TINY_TRAIN_EPISODES, cli
 
@@ -14,12 +14,23 @@ from lerobot_policy_advla.demo.cli import QUICK, DemoPlan, what_this_run_shows
 from lerobot_policy_advla.demo.heldout import describe, heldout_chunk_error
 
 
-def test_help_gives_the_measured_run_time_not_twenty_minutes():
-    out = subprocess.run([cli("advla-demo"), "--help"], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "about 30 minutes" in out.stdout and "26.5 and 33 min" in out.stdout
-    assert "20 minutes" not in out.stdout
-    assert "too short to solve the task" in out.stdout  # what --quick cannot show
+def test_help_gives_the_measured_run_time_not_twenty_minutes(capsys):
+    from importlib.metadata import entry_points
+
+    import pytest
+
+    from lerobot_policy_advla.demo import cli as demo_cli
+
+    (ep,) = [e for e in entry_points(group="console_scripts") if e.name == "advla-demo"]
+    assert ep.load() is demo_cli.main  # the installed `advla-demo` is this function
+    assert Path(cli("advla-demo")).is_file()
+    with pytest.raises(SystemExit) as done:
+        demo_cli.main(["--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert "about 30 minutes" in out and "26.5 and 33 min" in out
+    assert "20 minutes" not in out
+    assert "too short to solve the task" in out  # what --quick cannot show
 
 
 def _result(plan: DemoPlan, pc: float, heldout: dict) -> dict:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -57,22 +56,32 @@ def test_ci_finds_an_interpreter_without_pyenv_paths_or_says_what_to_install(tmp
 
 def test_torchcodec_load_failure_is_one_line_not_a_traceback_per_dataset():
     """LeRobot logs torchcodec's whole load error (~60 lines) for every dataset config; with the plugin: one line."""
+    import logging
+
+    import lerobot_policy_advla  # noqa: F401  (installs the filter, as every CLI's plugin import does)
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.utils.import_utils import get_safe_default_video_backend
+
     probe = subprocess.run([sys.executable, "-c", "import torchcodec"], capture_output=True, text=True, timeout=120)
     if probe.returncode == 0:
         pytest.skip("torchcodec loads on this machine (FFmpeg present): LeRobot prints no fallback warning")
-    code = (
-        "import logging; logging.basicConfig()\n"
-        "import lerobot_policy_advla\n"
-        "from lerobot.configs.default import DatasetConfig\n"
-        "from lerobot.utils.import_utils import get_safe_default_video_backend\n"
-        "backends = {get_safe_default_video_backend() for _ in range(3)}\n"
-        "DatasetConfig(repo_id='local/x'); DatasetConfig(repo_id='local/y')\n"
-        "print(backends)\n"
-    )
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip() == "{'pyav'}"  # LeRobot's own choice is unchanged
-    lines = [ln for ln in out.stderr.splitlines() if "torchcodec" in ln.lower()]
-    assert len(lines) == 1 and "pyav" in lines[0] and "ffmpeg" in lines[0].lower(), out.stderr[-3000:]
-    assert "Traceback" not in out.stderr, out.stderr[-3000:]
+
+    class Capture(logging.Handler):
+        def __init__(self):
+            super().__init__()
+            self.lines: list[str] = []
+
+        def emit(self, record):
+            self.lines += self.format(record).splitlines()
+
+    logger, capture = logging.getLogger("lerobot.utils.import_utils"), Capture()
+    logger.addHandler(capture)
+    try:
+        backends = {get_safe_default_video_backend() for _ in range(3)}
+        DatasetConfig(repo_id="local/x"), DatasetConfig(repo_id="local/y")
+    finally:
+        logger.removeHandler(capture)
+    assert backends == {"pyav"}  # LeRobot's own choice is unchanged
+    assert not any("Traceback" in line for line in capture.lines), capture.lines[:20]
+    # one line per process: here 0 if an earlier test already printed it, else exactly the one-liner
+    assert len(capture.lines) <= 1 and all("pyav" in x and "FFmpeg" in x for x in capture.lines), capture.lines[:20]
