@@ -10,8 +10,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -77,3 +79,30 @@ def test_lerobot_robot_client_drives_the_sim_arm_through_advla_policy_server(tin
         f"{client_out[-4000:]}")
     assert all(len(e["action"]) == 4 and all(math.isfinite(v) for v in e["action"]) for e in executed)
     assert "not supported" not in server_out and "advla" in server_out, server_out[-3000:]
+    served_ms = [float(m) for m in re.findall(r"Action chunk #\d+ generated \| Total time: ([0-9.]+)ms", server_out)]
+    assert served_ms, server_out[-3000:]  # LeRobot's server timed every chunk it served
+    local_ms = in_process_chunk_ms(tiny_checkpoint["ckpt"])
+    print(f"served chunks: {len(served_ms)}, server-side time per chunk (preprocess + ADVLA + postprocess): "
+          f"median {statistics.median(served_ms):.1f} ms, max {max(served_ms):.1f} ms; the same in process "
+          f"(as lerobot-rollout runs it): median {statistics.median(local_ms):.1f} ms")
+
+
+def in_process_chunk_ms(ckpt, reps: int = 5) -> list[float]:
+    """preprocessor -> predict_action_chunk -> postprocessor on the same checkpoint, in this process."""
+    import torch
+    from helpers import CAMERAS, STATE_DIM
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    policy = ADVLAPolicy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(PreTrainedConfig.from_pretrained(ckpt), pretrained_path=str(ckpt))
+    obs = {k: torch.rand(1, *shape) for k, shape in CAMERAS.items()}
+    obs.update({"observation.state": torch.zeros(1, STATE_DIM), "task": ["pick up the red cube"]})
+    times = []
+    for _ in range(reps + 1):
+        t0 = time.perf_counter()
+        post(policy.predict_action_chunk(pre(dict(obs))))
+        times.append(1000 * (time.perf_counter() - t0))
+    return times[1:]  # the first call warms up
