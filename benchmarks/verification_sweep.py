@@ -473,6 +473,50 @@ def _all_paired(res: dict) -> dict:
             for a in names for b in names if a != b and b in ("diffusion", "adv") and a != "diffusion"}
 
 
+# ---- latency of adaptive M -----------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def stage_latency(out: Path, args) -> dict:
+    """Per-chunk latency on held-out frames (batch 1): `diffusion`, `adv` fixed M and `adv` adaptive M.
+
+    Every frame runs every variant once per round, in a rotated order (interleaved), on the final checkpoint;
+    adaptive M stops on some frames and not on others, so the mean over frames is the number that matters.
+    """
+    from verifier import load_policy
+
+    step = args.latency_budget
+    policy, pre = load_policy(checkpoint_dir(out, step), "cpu")
+    model = policy.model
+    batches = load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
+    variants = {"diffusion": {"inference_mode": "diffusion", "adaptive_drafts": 0},
+                f"adv M={args.num_drafts}": {"inference_mode": "adv", "adaptive_drafts": 0},
+                f"adv adaptive (2 first, tau={args.agreement:g})": {"inference_mode": "adv", "adaptive_drafts": 2,
+                                                                    "draft_agreement": args.agreement}}
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    drafts: dict[str, list[int]] = {k: [] for k in variants}
+    names = list(variants)
+    for r in range(args.latency_rounds):
+        for i, raw in enumerate(batches):
+            batch = pre(dict(raw))
+            images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+            for j in range(len(names)):
+                name = names[(i + j + r) % len(names)]
+                for k, v in variants[name].items():
+                    setattr(model.config, k, v)
+                gen = torch.Generator().manual_seed(1000 * r + i)
+                t0 = time.perf_counter()
+                res = model.sample_actions(images, ids, mask, num_drafts=args.num_drafts, generator=gen)
+                times[name].append(1000 * (time.perf_counter() - t0))
+                drafts[name].append(int(res.num_drafted[0]) if res.num_drafted is not None else 1)
+    rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "calls": len(v),
+                "drafts_per_chunk": float(np.mean(drafts[k])), "overrides": variants[k]} for k, v in times.items()}
+    base = rows["diffusion"]["mean_ms"]
+    for r in rows.values():
+        r["mean_vs_diffusion"] = r["mean_ms"] / base
+    return {"checkpoint_step": step, "frames": len(batches), "rounds": args.latency_rounds, "variants": rows}
+
+
 # ---- report --------------------------------------------------------------------------------------------------
 
 
@@ -539,6 +583,15 @@ def render_markdown(result: dict) -> str:
         drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
                  for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
         lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+    if result.get("latency"):
+        lat = result["latency"]
+        lines += [f"## Latency per chunk, held-out frames, batch 1 ({lat['frames']} frames x {lat['rounds']} "
+                  f"interleaved rounds, checkpoint {lat['checkpoint_step']} steps)", "",
+                  f"Machine: {common.machine_line(lat['machine'])}.", "",
+                  common.markdown_table(["variant", "mean ms", "median ms", "drafts per chunk", "mean / diffusion"],
+                                        [[k, f"{r['mean_ms']:.1f}", f"{r['median_ms']:.1f}",
+                                          f"{r['drafts_per_chunk']:.2f}", f"{r['mean_vs_diffusion']:.2f}"]
+                                         for k, r in lat["variants"].items()]), ""]
     return "\n".join(lines)
 
 
@@ -585,7 +638,7 @@ def plot(result: dict, path: Path) -> None:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["record", "train", "heldout", "sim", "report", "all"])
+    p.add_argument("stage", choices=["record", "train", "heldout", "sim", "latency", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
     p.add_argument("--steps", type=int, default=STEPS)
     p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
@@ -601,6 +654,10 @@ def parse_args(argv=None):
     p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across modes)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
+    p.add_argument("--latency-budget", type=int, default=STEPS)
+    p.add_argument("--latency-frames", type=int, default=64)
+    p.add_argument("--latency-rounds", type=int, default=3)
+    p.add_argument("--agreement", type=float, default=1e-3, help="draft_agreement of the adaptive-M variants")
     p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verification_sweep")
     return p.parse_args(argv)
 
@@ -616,6 +673,11 @@ def main(argv=None) -> int:
         stage_train(out, args.steps, args.save_freq)
     if args.stage == "sim":  # simulation only (its own JSON per budget); `report` assembles everything
         stage_sim(out, args)
+    if args.stage in ("latency", "all"):
+        info = common.machine_info("cpu")
+        lat = stage_latency(out, args)
+        common.finish_machine_info(info)
+        common.write_json(out / "latency.json", {"machine": info, **lat})
     if args.stage in ("heldout", "report", "all"):
         info = common.machine_info("cpu")
         result = {"benchmark": "verification_sweep", "command": " ".join(["python", *sys.argv]), "machine": info,
@@ -626,6 +688,8 @@ def main(argv=None) -> int:
             stage_sim(out, args)
         if args.stage in ("report", "all"):
             result["sim"] = {int(f.stem): json.loads(f.read_text()) for f in sorted((out / "sim").glob("*.json"))}
+            if (out / "latency.json").exists():
+                result["latency"] = json.loads((out / "latency.json").read_text())
         common.finish_machine_info(info)
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))
