@@ -277,8 +277,15 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
     expected_random = errors.mean(1)
     oracle = errors.min(1)
     rows = {}
-    for name, score in rule_scores(a).items():
-        chosen = errors[np.arange(N), np.argmax(score, axis=1)]
+    scores = rule_scores(a)
+    chosen_errors = {name: errors[np.arange(N), np.argmax(score, axis=1)] for name, score in scores.items()}
+    # aggregates (not one of the drafts): the policy's selection="draft_mean" / "verified_mean"
+    order = np.argsort(-scores["mean (paper)"], axis=1, kind="stable")
+    half = np.take_along_axis(a["drafts"], order[:, : (M + 1) // 2, None, None], axis=1)
+    chosen_errors["draft_mean (no VLM; not a draft)"] = chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"])
+    chosen_errors["verified_mean (not a draft)"] = chunk_mse(half.mean(1), a["target"], a["is_pad"])
+    for name, chosen in chosen_errors.items():
+        score = scores.get(name, np.zeros_like(errors))
         d = chosen - expected_random
         lo, hi = common.bootstrap_ci(d)
         rows[name] = {
@@ -302,7 +309,8 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
     return {
         "frames": N, "episodes": int(np.unique(a["episode"]).size), "num_drafts": M,
         "mse": {"expected_random (= diffusion, one draft)": float(expected_random.mean()),
-                "oracle": float(oracle.mean()), "mean_of_drafts": float(((a["drafts"].mean(1) - a["target"]) ** 2).mean()),
+                "oracle": float(oracle.mean()),
+                "mean_of_drafts": float(chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]).mean()),
                 "ar_decode (valid frames)": float(a["ar_error"][ar_valid].mean()) if ar_valid.any() else None,
                 "ar_valid_rate": float(ar_valid.mean())},
         "rules": rows,
@@ -333,6 +341,12 @@ def adaptive_rows(a: dict[str, np.ndarray], m0: int = 2, rule: str = "mean (pape
                      "mse": float(err.mean()), "mse_fixed_M": float(fixed.mean()), "minus_fixed": float(d.mean()),
                      "ci95_episodes": cluster_ci(d, a["episode"])})
     return rows
+
+
+def chunk_mse(chunks: np.ndarray, target: np.ndarray, is_pad: np.ndarray) -> np.ndarray:
+    """MSE of chunks (N, H, A) to the target (N, H, A) over valid steps (is_pad (N, H) True = padded): (N,)."""
+    valid = (~is_pad.astype(bool))[:, :, None]
+    return (((chunks - target) ** 2) * valid).sum((1, 2)) / (valid.sum((1, 2)) * target.shape[-1]).clip(min=1)
 
 
 def dimension_shares(a: dict[str, np.ndarray]) -> list[float]:

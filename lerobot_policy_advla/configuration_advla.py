@@ -16,7 +16,7 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, random-init SmolVLM-architecture model
 
 InferenceMode = Literal["adv", "diffusion", "ar"]
-Selection = Literal["argmin", "kth", "random", "first", "verified_consensus"]
+Selection = Literal["argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean"]
 VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
@@ -86,7 +86,9 @@ class ADVLAConfig(PreTrainedConfig):
         num_steps: Euler steps of the flow-matching sampler.
         selection: ``argmin`` (lowest perplexity), ``kth`` (K-th lowest, `selection_k`), ``random``,
             ``first`` (the first draft, i.e. diffusion-only with verification logged), ``verified_consensus``
-            (the most central draft among the better half by perplexity; see verifier.select_drafts).
+            (the most central draft among the better half by perplexity; see verifier.select_drafts),
+            ``verified_mean`` (the mean of the better half by perplexity: not one of the drafts), ``draft_mean``
+            (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise).
         selection_k: K for ``kth`` (1 = argmin).
         verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
             paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the

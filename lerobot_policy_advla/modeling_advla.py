@@ -526,13 +526,20 @@ class ADVLAModel(nn.Module):
         return self._verify_and_select(prefix, drafts, generator)
 
     def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None) -> ADVLAOutput:
+        B, M = drafts.shape[:2]
+        num_drafted = torch.full((B,), M, device=drafts.device)
+        if self.config.selection == "draft_mean":  # no verification: the mean of the M drafts (a baseline)
+            return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=num_drafted)
         scores = self.verify(prefix, drafts)  # (B, M)
-        sel = select_drafts(scores, self.config.selection, k=self.config.selection_k, generator=generator,
-                            drafts=drafts)
-        chosen = drafts[torch.arange(drafts.shape[0], device=drafts.device), sel.index]  # (B, H, A)
-        M = drafts.shape[1]
-        return ADVLAOutput(actions=chosen, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin,
-                           num_drafted=torch.full((drafts.shape[0],), M, device=drafts.device))
+        rule = "argmin" if self.config.selection == "verified_mean" else self.config.selection
+        sel = select_drafts(scores, rule, k=self.config.selection_k, generator=generator, drafts=drafts)
+        if self.config.selection == "verified_mean":  # the mean of the better half by perplexity
+            keep = sel.rank_order[:, : (M + 1) // 2]  # (B, ceil(M/2))
+            actions = drafts.gather(1, keep[..., None, None].expand(-1, -1, *drafts.shape[2:])).mean(1)
+        else:
+            actions = drafts[torch.arange(B, device=drafts.device), sel.index]  # (B, H, A)
+        return ADVLAOutput(actions=actions, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin,
+                           num_drafted=num_drafted)
 
     def _sample_adaptive(self, prefix: Prefix, M: int, *, noise=None, generator=None, **rtc_kwargs) -> ADVLAOutput:
         """Adaptive M: draft `adaptive_drafts` first; samples whose drafts agree execute their first draft.

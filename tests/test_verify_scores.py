@@ -165,3 +165,28 @@ def test_verified_consensus_picks_the_most_central_of_the_better_half():
     assert select_drafts(scores, "argmin").index.tolist() == [0]
     with pytest.raises(ValueError, match="needs the drafts"):
         select_drafts(scores, "verified_consensus")
+
+
+@torch.no_grad()
+def test_draft_mean_and_verified_mean_average_the_right_drafts(sharp):
+    policy, batch = sharp[0], sharp[1]
+    model = policy.model
+    noise = torch.randn(2, 4, policy.config.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(7))
+    images, ids, mask = policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    outs = {}
+    for rule in ("argmin", "draft_mean", "verified_mean"):
+        model.config.selection = rule
+        try:
+            outs[rule] = model.sample_actions(images, ids, mask, mode="adv", num_drafts=4, noise=noise)
+        finally:
+            model.config.selection = "argmin"
+    drafts, scores = outs["argmin"].drafts, outs["argmin"].scores
+    assert outs["draft_mean"].scores is None  # no verification pass at all
+    torch.testing.assert_close(outs["draft_mean"].actions, drafts.mean(1), atol=0, rtol=0)
+    best2 = scores.argsort(1, descending=True)[:, :2]  # the better half of 4 drafts
+    expected = torch.stack([drafts[b, best2[b]].mean(0) for b in range(2)])
+    torch.testing.assert_close(outs["verified_mean"].actions, expected, atol=1e-6, rtol=0)
+    # mutation: the worse half's mean is a different chunk (the ranking matters)
+    worst2 = scores.argsort(1)[:, :2]
+    other = torch.stack([drafts[b, worst2[b]].mean(0) for b in range(2)])
+    assert (other - expected).abs().max() > 0.1
