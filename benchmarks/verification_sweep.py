@@ -609,6 +609,65 @@ def render_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+README_BEGIN, README_END = "<!-- VERIFICATION-SWEEP:BEGIN (benchmarks/verification_sweep.py report) -->", \
+    "<!-- VERIFICATION-SWEEP:END -->"
+SUMMARY_RULES = ("mean (paper)", "sum", "consensus (no VLM)", "verified_consensus (mean)",
+                 "draft_mean (no VLM; not a draft)")
+
+
+def readme_summary(result: dict) -> str:
+    """The headline tables for the top-level README (written between its VERIFICATION-SWEEP markers)."""
+    rows = []
+    for step, h in result["heldout"].items():
+        r = h["rules"]
+        rows.append([step, f"{h['mse']['expected_random (= diffusion, one draft)']:.3f}"]
+                    + [f"{r[k]['minus_random']:+.3f} {_ci(r[k]['ci95_episodes'], 3)}" for k in SUMMARY_RULES]
+                    + [f"{h['mse']['oracle'] - h['mse']['expected_random (= diffusion, one draft)']:+.3f}",
+                       f"{r['mean (paper)']['rank_corr_with_error']:+.2f}"])
+    lines = [f"Held-out chunk error (MSE, normalized units; {next(iter(result['heldout'].values()))['frames']} frames "
+             "of the 8 held-out episodes, M = 8 drafts, the same drafts under every rule): chosen - random with its "
+             "95% CI over episodes (< 0: the rule picks better than a random draft, i.e. better than `diffusion`).",
+             "",
+             common.markdown_table(["steps", "random MSE", "paper (mean log-lik.)", "`sum`", "consensus (no VLM)",
+                                    "`verified_consensus`", "`draft_mean` (no VLM)", "oracle", "rank corr (paper)"],
+                                   rows), ""]
+    if result.get("sim"):
+        names = list(dict.fromkeys(n for s in result["sim"].values() for n in s["modes"]))
+        srows = []
+        for step, s in sorted(result["sim"].items(), key=lambda kv: int(kv[0])):
+            cells = []
+            for n in names:
+                r = s["modes"].get(n)
+                if r is None:
+                    cells.append("-")
+                    continue
+                cell = f"{r['successes']}/{r['episodes']}"
+                if r.get("ar_chunks") is not None:
+                    cell += f" ({100 * r['ar_fallback_rate']:.0f}% chunks fell back; pure {r['pure_successes']}/{r['pure_episodes']})"
+                cells.append(cell)
+            d = s["paired_differences"].get("adv - diffusion")
+            srows.append([step, *cells, "-" if d is None else f"{d['points']:+.0f} {_ci(d['ci95_points'], 0)}"])
+        lines += ["MetaWorld success, the same 20 (task, seed) episodes per variant (5 seeds x 4 tasks, <= "
+                  f"{result.get('sim_max_steps', 150)} steps, fast renderer):", "",
+                  common.markdown_table(["steps", *names, "adv - diffusion, points (95% CI)"], srows), ""]
+    if result.get("latency"):
+        lat = result["latency"]
+        lines += [f"Latency per chunk on held-out frames (batch 1, {lat['frames']} frames x {lat['rounds']} rounds, "
+                  f"{lat['checkpoint_step']}-step checkpoint, same machine): " + "; ".join(
+                      f"{k} {r['mean_ms']:.0f} ms mean ({r['drafts_per_chunk']:.1f} drafts/chunk, "
+                      f"{r['mean_vs_diffusion']:.2f}x diffusion)" for k, r in lat["variants"].items()) + ".", ""]
+    return "\n".join(lines)
+
+
+def update_readme(readme: Path, summary: str) -> None:
+    text = readme.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise SystemExit(f"{readme} has no {README_BEGIN} ... {README_END} markers")
+    head, rest = text.split(README_BEGIN, 1)
+    _, tail = rest.split(README_END, 1)
+    readme.write_text(f"{head}{README_BEGIN}\n{summary}\n{README_END}{tail}")
+
+
 def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.5f}"
 
@@ -668,6 +727,8 @@ def parse_args(argv=None):
     p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across modes)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=Path(__file__).resolve().parent.parent / "README.md",
+                   help="README whose VERIFICATION-SWEEP block `report` rewrites ('' to skip)")
     p.add_argument("--latency-budget", type=int, default=STEPS)
     p.add_argument("--latency-frames", type=int, default=64)
     p.add_argument("--latency-rounds", type=int, default=3)
@@ -701,6 +762,7 @@ def main(argv=None) -> int:
         if args.stage == "all":
             stage_sim(out, args)
         if args.stage in ("report", "all"):
+            result["sim_max_steps"] = args.sim_max_steps
             result["sim"] = {int(f.stem): json.loads(f.read_text()) for f in sorted((out / "sim").glob("*.json"))}
             if (out / "latency.json").exists():
                 result["latency"] = json.loads((out / "latency.json").read_text())
@@ -708,6 +770,8 @@ def main(argv=None) -> int:
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))
         plot(result, args.results.with_suffix(".png"))
+        if args.stage == "report" and args.readme:
+            update_readme(args.readme, readme_summary(result))
     return 0
 
 
