@@ -14,7 +14,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- RESULTS:BEGIN (written by benchmarks/report.py) -->", "<!-- RESULTS:END -->"
-ORDER = ("latency", "train_throughput", "verifier", "sim_success")
+ORDER = ("latency", "train_throughput", "verification_sweep", "verifier", "sim_success")
 
 
 def collect(results: Path) -> list[Path]:

@@ -629,7 +629,7 @@ def readme_summary(result: dict) -> str:
              "95% CI over episodes (< 0: the rule picks better than a random draft, i.e. better than `diffusion`).",
              "",
              common.markdown_table(["steps", "random MSE", "paper (mean log-lik.)", "`sum`", "consensus (no VLM)",
-                                    "`verified_consensus`", "`draft_mean` (no VLM)", "oracle", "rank corr (paper)"],
+                                    "`verified_consensus`", "`draft_mean` (no VLM)", "oracle - random", "rank corr (paper)"],
                                    rows), ""]
     if result.get("sim"):
         names = list(dict.fromkeys(n for s in result["sim"].values() for n in s["modes"]))
@@ -685,18 +685,21 @@ def plot(result: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     if result.get("sim"):
         steps = sorted(result["sim"], key=int)
-        for mode in result["sim"][steps[0]]["modes"]:
-            rates = [100 * result["sim"][s]["modes"][mode]["success_rate"] for s in steps]
-            lo = [100 * result["sim"][s]["modes"][mode]["ci95"][0] for s in steps]
-            hi = [100 * result["sim"][s]["modes"][mode]["ci95"][1] for s in steps]
-            x = [int(s) for s in steps]
-            axes[0].plot(x, rates, marker="o", label=mode)
-            axes[0].fill_between(x, lo, hi, alpha=0.1)
-        axes[0].set(xlabel="training steps", ylabel="success %", title="MetaWorld success (Wilson 95% CI)")
+        names = list(dict.fromkeys(n for st in steps for n in result["sim"][st]["modes"]))
+        for i, mode in enumerate(names):
+            have = [st for st in steps if mode in result["sim"][st]["modes"]]
+            rates = [100 * result["sim"][st]["modes"][mode]["success_rate"] for st in have]
+            lo = [100 * result["sim"][st]["modes"][mode]["ci95"][0] for st in have]
+            hi = [100 * result["sim"][st]["modes"][mode]["ci95"][1] for st in have]
+            x = [int(st) + 40 * (i - len(names) / 2) for st in have]  # side by side: equal rates stay visible
+            axes[0].errorbar(x, rates, yerr=[np.subtract(rates, lo), np.subtract(hi, rates)], marker="os^Dvx"[i % 6],
+                             capsize=2, label=mode, linestyle="-" if len(have) > 1 else "none")
+        axes[0].set(xlabel="training steps", ylabel="success %",
+                    title="MetaWorld success, 20 paired episodes (Wilson 95% CI)")
         axes[0].legend()
     steps = sorted(result["heldout"], key=int)
     x = [int(s) for s in steps]
-    for name in result["heldout"][steps[0]]["rules"]:
+    for name in [*SUMMARY_RULES, "nearest AR decode (reference)"]:
         y = [result["heldout"][s]["rules"][name]["minus_random"] for s in steps]
         lo = [result["heldout"][s]["rules"][name]["ci95_episodes"][0] for s in steps]
         hi = [result["heldout"][s]["rules"][name]["ci95_episodes"][1] for s in steps]
@@ -704,7 +707,7 @@ def plot(result: dict, path: Path) -> None:
     axes[1].axhline(0, color="k", lw=0.8)
     axes[1].set(xscale="log", xlabel="training steps", ylabel="chosen - random MSE (< 0: selection helps)",
                 title="verifier gain on held-out frames (episode CI)")
-    axes[1].legend(fontsize=6)
+    axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

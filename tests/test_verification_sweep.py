@@ -1,0 +1,59 @@
+"""The sweep's held-out analysis tells an informative score from an inverted one (synthetic arrays, no model)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import verification_sweep as vs  # noqa: E402
+
+
+def _arrays(aligned: bool, n: int = 64, m: int = 8, h: int = 5, a: int = 2, t: int = 12, seed: int = 0) -> dict:
+    """Frames whose drafts are the target plus noise of growing size; the score follows (or inverts) the error."""
+    rng = np.random.default_rng(seed)
+    target = rng.normal(size=(n, h, a))
+    scale = rng.permutation(np.tile(np.linspace(0.1, 1.0, m), (n, 1)).T).T  # (n, m) noise size per draft
+    drafts = target[:, None] + scale[..., None, None] * rng.normal(size=(n, m, h, a))
+    is_pad = np.zeros((n, h), bool)
+    errors = vs.chunk_mse(drafts.reshape(n * m, h, a), np.repeat(target, m, 0), np.repeat(is_pad, m, 0)).reshape(n, m)
+    per_token = (-errors if aligned else errors)[..., None] / t  # (n, m, 1): the same log-prob on every token
+    return {
+        "drafts": drafts, "target": target, "is_pad": is_pad, "errors": errors,
+        "lp_full": np.broadcast_to(per_token, (n, m, t)).copy(), "lp_grammar": np.broadcast_to(per_token, (n, m, t)).copy(),
+        "tok_mask": np.ones((n, m, t)), "tok_number": np.tile(np.arange(t) // 2, (n, m, 1)),
+        "text_len": np.full((n, m), t), "ar_actions": target.copy(), "ar_valid": np.ones(n, bool),
+        "ar_error": np.zeros(n), "ar_lp_full": np.zeros(n), "task": np.arange(n) % 2, "episode": np.arange(n) // 8,
+        "task_names": np.array(["task a", "task b"]),
+    }
+
+
+@pytest.mark.parametrize("aligned", [True, False])
+def test_heldout_summary_separates_an_informative_score_from_an_inverted_one(aligned):
+    summary = vs.summarize_heldout(_arrays(aligned))
+    paper = summary["rules"]["mean (paper)"]
+    if aligned:  # the score is minus the error: it picks the oracle
+        assert paper["rank_corr_with_error"] > 0.99 and paper["ci95_episodes"][1] < 0
+        assert paper["share_of_oracle_gap"] == pytest.approx(1.0)
+    else:  # the score is the error: it picks the worst draft, and the summary must say so
+        assert paper["rank_corr_with_error"] < -0.99 and paper["ci95_episodes"][0] > 0
+    # rules that ignore the score do not move with it
+    other = vs.summarize_heldout(_arrays(not aligned))["rules"]["consensus (no VLM)"]
+    assert summary["rules"]["consensus (no VLM)"]["mse"] == pytest.approx(other["mse"])
+    # the mean of the drafts is never worse than a random draft (convexity): reported, but not as a win rate
+    assert summary["rules"]["draft_mean (no VLM; not a draft)"]["beats_random_rate"] == 1.0
+
+
+def test_episode_split_holds_out_the_last_episodes_of_every_task():
+    train, held = vs.episode_split(n_tasks=2, per_task=4, held_out=1)
+    assert held == [3, 7] and train == [0, 1, 2, 4, 5, 6]
+
+
+def test_adaptive_replay_stops_on_its_quantile_share_and_counts_drafts():
+    rows = vs.adaptive_rows(_arrays(True))
+    assert [r["quantile"] for r in rows] == [0.5, 0.67, 0.8, 0.9]
+    assert all(abs(r["stopped"] - r["quantile"]) < 0.05 for r in rows)
+    assert all(r["drafts_per_chunk"] == pytest.approx(2 * r["stopped"] + 8 * (1 - r["stopped"])) for r in rows)
