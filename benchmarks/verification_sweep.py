@@ -303,7 +303,7 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
     drivers = {f: {"score_mean": _spearman(mean_score, v), "error": _spearman(v, errors)}
                for f, v in (("magnitude", magnitude), ("text_length", a["text_len"].astype(float)),
                             ("roughness", smooth))}
-    texts_distinct = [len({tuple(np.round(r.reshape(-1), 6)) for r in fr}) for fr in a["drafts"]]
+    texts_distinct = distinct_texts(a["drafts"])
     spread = -consensus(a["drafts"]).mean(1) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
     ar_valid = a["ar_valid"].astype(bool)
     return {
@@ -312,6 +312,7 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
                 "oracle": float(oracle.mean()),
                 "mean_of_drafts": float(chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]).mean()),
                 "ar_decode (valid frames)": float(a["ar_error"][ar_valid].mean()) if ar_valid.any() else None,
+                "ar_decode median": float(np.median(a["ar_error"][ar_valid])) if ar_valid.any() else None,
                 "ar_valid_rate": float(ar_valid.mean())},
         "rules": rows,
         "score_drivers_rank_corr": drivers,
@@ -341,6 +342,15 @@ def adaptive_rows(a: dict[str, np.ndarray], m0: int = 2, rule: str = "mean (pape
                      "mse": float(err.mean()), "mse_fixed_M": float(fixed.mean()), "minus_fixed": float(d.mean()),
                      "ci95_episodes": cluster_ci(d, a["episode"])})
     return rows
+
+
+def distinct_texts(drafts: np.ndarray, scale: float = 10.0) -> list[int]:
+    """Distinct Textual FAST texts among each frame's drafts (the recipe's codec: `fast_scale` 10)."""
+    from lerobot_policy_advla.textual_fast import make_codec
+
+    N, M, H, A = drafts.shape
+    texts = make_codec("textual_fast", H, A, scale=scale).encode(torch.from_numpy(drafts.reshape(N * M, H, A)).float())
+    return [len(set(texts[i * M : (i + 1) * M])) for i in range(N)]
 
 
 def chunk_mse(chunks: np.ndarray, target: np.ndarray, is_pad: np.ndarray) -> np.ndarray:
@@ -559,7 +569,8 @@ def render_markdown(result: dict) -> str:
         lines += [f"### {step} steps ({h['frames']} frames of {h['episodes']} episodes, M = {h['num_drafts']})", "",
                   f"random {m['expected_random (= diffusion, one draft)']:.5f}, oracle {m['oracle']:.5f}, mean of "
                   f"drafts {m['mean_of_drafts']:.5f}, AR decode {_fmt(m['ar_decode (valid frames)'])} "
-                  f"(valid {100 * m['ar_valid_rate']:.0f}% of frames); distinct drafts {h['distinct_drafts_mean']:.1f}"
+                  f"(median {_fmt(m.get('ar_decode median'))}; valid {100 * m['ar_valid_rate']:.0f}% of frames); distinct "
+                  f"Textual FAST texts {h['distinct_drafts_mean']:.1f}"
                   f"/{h['num_drafts']}; spread {h['draft_spread_mean']:.5f}, oracle gap {h['oracle_gap_mean']:.5f}.",
                   "",
                   common.markdown_table(
