@@ -44,8 +44,9 @@ _HUB_REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 _NOT_ON_CLI = {"type", "input_features", "output_features", "device", "pretrained_path", "pretrained_revision",
                "push_to_hub", "repo_id", "use_peft"}
 # Draft/verify settings shown in the card, in this order (all are inference-time: overridable at eval).
-DRAFT_VERIFY_FIELDS = ("inference_mode", "num_drafts", "num_steps", "selection", "selection_k", "action_codec",
-                       "fast_scale", "codec_num_bins", "max_action_tokens", "ar_invalid_fallback")
+DRAFT_VERIFY_FIELDS = ("inference_mode", "num_drafts", "num_steps", "selection", "selection_k", "verify_score",
+                       "adaptive_drafts", "draft_agreement", "action_codec", "fast_scale", "codec_num_bins",
+                       "max_action_tokens", "ar_invalid_fallback")
 
 
 @dataclass(frozen=True)

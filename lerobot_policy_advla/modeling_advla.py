@@ -819,7 +819,8 @@ class ADVLAPolicy(PreTrainedPolicy):
         if out.fallback is not None:
             self._count_ar_fallbacks(out.fallback)
         # ar mode decodes text and ignores the leftover (out.drafts is None there)
-        guided = self.model.rtc_enabled() and rtc.get("prev_chunk_left_over") is not None and out.drafts is not None
+        guided = (self.model.rtc_enabled() and rtc.get("prev_chunk_left_over") is not None and out.drafts is not None
+                  and self.config.drafter != "masked")  # masked drafts are not guided (flow ones are, in `both`)
         self.last_diagnostics["rtc_guided"] = guided
         if guided and not self._rtc_announced:  # once per processor: a log line that says RTC really is on
             self._rtc_announced = True

@@ -240,6 +240,7 @@ def test_card_renders_offline_with_a_hub_backbone_and_names_it_base_model(monkey
     assert "[HuggingFaceTB/SmolVLM2-500M-Video-Instruct](https://huggingface.co/HuggingFaceTB/SmolVLM2-500M-Video" \
            "-Instruct), pretrained weights" in text
     assert "| `num_drafts` | `16` |" in text and "| `selection_k` | `3` |" in text
+    assert "| `verify_score` | `mean` |" in text and "| `adaptive_drafts` | `0` |" in text
     train = _code_block_after(text, "## Train")
     assert "--policy.vlm_model_name=HuggingFaceTB/SmolVLM2-500M-Video-Instruct" in train
     assert "--policy.dtype=bfloat16" in train and "--policy.tiny_" not in train  # tiny sizes are irrelevant here
