@@ -94,6 +94,52 @@ def train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_FREQ) -> 
                               episodes=train, save_freq=save_freq)
 
 
+def smolvla_train_command(out: Path, steps: int = STEPS) -> list[str]:
+    """LeRobot's SmolVLA on the same data, episodes, steps, batch, seed, lr schedule, chunk and image size.
+
+    Its backbone is a random-init SmolVLM with the tiny backbone's sizes (`write_smolvlm_folder`, SmolLM2's 49k
+    tokenizer: SmolVLA needs a real tokenizer), all text layers, and the VLM trained like ADVLA's
+    (`train_expert_only=false`, vision tower not frozen). SmolVLA's own normalization (mean/std) is kept, so its
+    errors are compared in raw action units (`stage_smolvla_heldout`).
+    """
+    from lerobot_policy_advla import ADVLAConfig
+    from lerobot_policy_advla.demo.cli import lerobot_bin
+
+    train, _ = episode_split()
+    tiny = ADVLAConfig()
+    return [
+        lerobot_bin("lerobot-train"), "--policy.type=smolvla", f"--policy.vlm_model_name={out / 'smolvlm_tiny'}",
+        "--policy.load_vlm_weights=false", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--policy.chunk_size=20", "--policy.n_action_steps=10", f"--policy.num_vlm_layers={tiny.tiny_num_layers}",
+        "--policy.train_expert_only=false", "--policy.freeze_vision_encoder=false",
+        "--policy.resize_imgs_with_padding=[128,128]", "--policy.optimizer_lr=0.0003",
+        "--policy.scheduler_warmup_steps=100", f"--policy.scheduler_decay_steps={steps}",
+        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}",
+        f"--steps={steps}", "--batch_size=8", "--num_workers=1", f"--save_freq={steps}", "--log_freq=300",
+        "--seed=1000", "--wandb.enable=false", f"--output_dir={out / 'smolvla_train'}",
+    ]
+
+
+def stage_smolvla_train(out: Path, steps: int) -> None:
+    import subprocess
+
+    from lerobot_policy_advla import ADVLAConfig
+
+    if (out / "smolvla_train" / "checkpoints" / "last").exists():
+        print("smolvla: checkpoint exists, kept")
+        return
+    if not (out / "smolvlm_tiny" / "config.json").exists():
+        common.write_smolvlm_folder(out / "smolvlm_tiny", "tiny", common.smolvlm_tokenizer(),
+                                    ADVLAConfig(tiny_image_size=128))
+    cmd = smolvla_train_command(out, steps)
+    (out / "smolvla_train_command.txt").write_text(" ".join(cmd) + "\n")
+    t0 = time.perf_counter()
+    with open(out / "smolvla_train.log", "wb") as log:
+        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
+                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"})
+    print(f"smolvla: {steps} steps in {time.perf_counter() - t0:.0f} s")
+
+
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
     import subprocess
 
@@ -497,6 +543,56 @@ def _all_paired(res: dict) -> dict:
             for a in names for b in names if a != b and b in ("diffusion", "adv") and a != "diffusion"}
 
 
+# ---- SmolVLA on the same data: held-out chunk error in raw action units ------------------------------------
+
+
+@torch.no_grad()
+def stage_smolvla_heldout(out: Path, args) -> dict:
+    """Held-out chunk MSE in raw action units (each policy's own postprocessor) of SmolVLA and of ADVLA's
+    modes/selections at the same steps, on the same frames; raw target chunks from the dataset."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from verifier import load_policy
+
+    advla, advla_pre = load_policy(checkpoint_dir(out, args.steps), "cpu")
+    _, advla_post = make_pre_post_processors(advla.config, pretrained_path=str(checkpoint_dir(out, args.steps)))
+    path = out / "smolvla_train" / "checkpoints" / "last" / "pretrained_model"
+    cfg = PreTrainedConfig.from_pretrained(path)
+    smolvla = get_policy_class(cfg.type).from_pretrained(path).eval()
+    s_pre, s_post = make_pre_post_processors(cfg, pretrained_path=str(path),
+                                             preprocessor_overrides={"device_processor": {"device": "cpu"}})
+    batches = load_heldout_batches(out, advla.config.chunk_size, args.max_frames, args.batch_size)
+    errs: dict[str, list] = {}
+    gen = torch.Generator().manual_seed(args.seed)
+    for raw in batches:
+        target, is_pad = raw["action"], raw["action_is_pad"]  # raw units (B, H, A)
+        valid = (~is_pad)[..., None].float()
+
+        def mse(chunk):
+            return (((chunk.float() - target) ** 2) * valid).sum((1, 2)) / (valid.sum((1, 2)) * target.shape[-1])
+
+        b = s_pre(dict(raw))
+        errs.setdefault("smolvla", []).append(mse(s_post(smolvla.predict_action_chunk(b))))
+        b = advla_pre(dict(raw))
+        images, (ids, mask) = advla._images(b), advla._prompt(b)
+        noise = torch.randn(target.shape[0], args.num_drafts, *target.shape[1:], generator=gen)
+        for name, mode, selection in (("advla adv (paper argmin)", "adv", "argmin"), ("advla diffusion", "diffusion",
+                                      "argmin"), ("advla draft_mean", "adv", "draft_mean"),
+                                      ("advla verified_consensus", "adv", "verified_consensus")):
+            advla.config.selection = selection
+            res = advla.model.sample_actions(images, ids, mask, mode=mode, num_drafts=args.num_drafts,
+                                             noise=noise[:, :1] if mode == "diffusion" else noise)
+            errs.setdefault(name, []).append(mse(advla_post(res.actions)))
+        advla.config.selection = "argmin"
+    rows = {k: torch.cat(v).numpy() for k, v in errs.items()}
+    episodes = np.concatenate([b["episode_index"].numpy() for b in batches])
+    base = rows["smolvla"]
+    return {"steps": args.steps, "frames": int(base.size), "units": "raw action units",
+            "mse": {k: float(v.mean()) for k, v in rows.items()},
+            "minus_smolvla": {k: {"mean": float((v - base).mean()), "ci95_episodes": cluster_ci(v - base, episodes)}
+                              for k, v in rows.items() if k != "smolvla"}}
+
+
 # ---- latency of adaptive M -----------------------------------------------------------------------------------
 
 
@@ -608,6 +704,9 @@ def render_markdown(result: dict) -> str:
         drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
                  for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
         lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+    if result.get("smolvla"):
+        lines += ["## SmolVLA baseline on the same data", "", f"Command: `{result['smolvla']['train_command']}`", "",
+                  smolvla_line(result["smolvla"]), ""]
     if result.get("latency"):
         lat = result["latency"]
         lines += [f"## Latency per chunk, held-out frames, batch 1 ({lat['frames']} frames x {lat['rounds']} "
@@ -661,6 +760,8 @@ def readme_summary(result: dict) -> str:
         lines += ["MetaWorld success, the same 20 (task, seed) episodes per variant (5 seeds x 4 tasks, <= "
                   f"{result.get('sim_max_steps', 150)} steps, fast renderer):", "",
                   common.markdown_table(["steps", *names, "adv - diffusion, points (95% CI)"], srows), ""]
+    if result.get("smolvla"):
+        lines += [smolvla_line(result["smolvla"]), ""]
     if result.get("latency"):
         lat = result["latency"]
         lines += [f"Latency per chunk on held-out frames (batch 1, {lat['frames']} frames x {lat['rounds']} rounds, "
@@ -668,6 +769,15 @@ def readme_summary(result: dict) -> str:
                       f"{k} {r['mean_ms']:.0f} ms mean ({r['drafts_per_chunk']:.1f} drafts/chunk, "
                       f"{r['mean_vs_diffusion']:.2f}x diffusion)" for k, r in lat["variants"].items()) + ".", ""]
     return "\n".join(lines)
+
+
+def smolvla_line(sv: dict) -> str:
+    diffs = "; ".join(f"{k} {sv['mse'][k]:.4f} ({d['mean']:+.4f} {_ci(d['ci95_episodes'], 4)})"
+                      for k, d in sv["minus_smolvla"].items())
+    return (f"Against LeRobot's SmolVLA trained on the same episodes, steps ({sv['steps']}), batch, seed, lr schedule, "
+            f"chunk and image size (random-init SmolVLM with the tiny sizes, VLM trained as ADVLA's), held-out "
+            f"chunk MSE in raw action units on the same {sv['frames']} frames: SmolVLA {sv['mse']['smolvla']:.4f}; "
+            f"{diffs} (minus SmolVLA, 95% CI over episodes).")
 
 
 def update_readme(readme: Path, summary: str) -> None:
@@ -725,7 +835,7 @@ def plot(result: dict, path: Path) -> None:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["record", "train", "heldout", "sim", "latency", "report", "all"])
+    p.add_argument("stage", choices=["record", "train", "heldout", "sim", "latency", "smolvla", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
     p.add_argument("--steps", type=int, default=STEPS)
     p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
@@ -760,6 +870,9 @@ def main(argv=None) -> int:
         stage_record(out)
     if args.stage in ("train", "all"):
         stage_train(out, args.steps, args.save_freq)
+    if args.stage in ("smolvla", "all"):
+        stage_smolvla_train(out, args.steps)
+        common.write_json(out / "smolvla_heldout.json", stage_smolvla_heldout(out, args))
     if args.stage == "sim":  # simulation only (its own JSON per budget); `report` assembles everything
         stage_sim(out, args)
     if args.stage in ("latency", "all"):
@@ -780,6 +893,9 @@ def main(argv=None) -> int:
             result["sim"] = {int(f.stem): json.loads(f.read_text()) for f in sorted((out / "sim").glob("*.json"))}
             if (out / "latency.json").exists():
                 result["latency"] = json.loads((out / "latency.json").read_text())
+            if (out / "smolvla_heldout.json").exists():
+                result["smolvla"] = json.loads((out / "smolvla_heldout.json").read_text())
+                result["smolvla"]["train_command"] = (out / "smolvla_train_command.txt").read_text().strip()
         common.finish_machine_info(info)
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))

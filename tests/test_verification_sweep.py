@@ -57,3 +57,26 @@ def test_adaptive_replay_stops_on_its_quantile_share_and_counts_drafts():
     assert [r["quantile"] for r in rows] == [0.5, 0.67, 0.8, 0.9]
     assert all(abs(r["stopped"] - r["quantile"]) < 0.05 for r in rows)
     assert all(r["drafts_per_chunk"] == pytest.approx(2 * r["stopped"] + 8 * (1 - r["stopped"])) for r in rows)
+
+
+def test_held_out_measurement_runs_on_a_real_checkpoint(tiny_checkpoint, tmp_path, monkeypatch):
+    """The model path of the sweep (drafts, full and grammar-only token log-probs, token->number map, AR decode)
+    on the session's tiny lerobot-train checkpoint; the analysis of its arrays has every rule and finite errors."""
+    import argparse
+
+    out = tmp_path / "sweep"
+    (out / "train" / "checkpoints" / "000030").mkdir(parents=True)
+    (out / "dataset").symlink_to(tiny_checkpoint["dataset"])
+    (out / "train" / "checkpoints" / "000030" / "pretrained_model").symlink_to(tiny_checkpoint["ckpt"])
+    monkeypatch.setattr(vs, "REPO_ID", "local/advla_tiny")
+    monkeypatch.setattr(vs, "episode_split", lambda: ([0, 1, 2], [3]))
+    args = argparse.Namespace(max_frames=6, batch_size=3, num_drafts=3, seed=0, max_tokens=4096)
+    arrays = vs.measure_checkpoint(vs.checkpoint_dir(out, 30), out, args)
+    assert arrays["errors"].shape == (6, 3) and np.isfinite(arrays["errors"]).all()
+    mask = arrays["tok_mask"].astype(bool)
+    # grammar-only log-probs renormalize over fewer tokens: never below the full-vocabulary ones
+    assert (arrays["lp_grammar"][mask] >= arrays["lp_full"][mask] - 1e-5).all()
+    assert (arrays["tok_number"][mask] >= -1).all() and (arrays["tok_number"][~mask] == -1).all()
+    summary = vs.summarize_heldout(arrays)
+    assert set(vs.SUMMARY_RULES) <= set(summary["rules"])
+    assert all(np.isfinite(r["mse"]) for r in summary["rules"].values())
