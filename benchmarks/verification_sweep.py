@@ -771,11 +771,25 @@ def readme_summary(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _train_seconds(log: Path) -> float:
+    """Wall time of a lerobot-train run from its log's first and last timestamps (INFO YYYY-MM-DD HH:MM:SS)."""
+    import datetime as dt
+    import re
+
+    stamps = re.findall(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)", log.read_text(errors="replace")) if log.exists() else []
+    if len(stamps) < 2:
+        return float("nan")
+    t = [dt.datetime.strptime(x, "%Y-%m-%d %H:%M:%S") for x in (stamps[0], stamps[-1])]
+    return (t[1] - t[0]).total_seconds()
+
+
 def smolvla_line(sv: dict) -> str:
     diffs = "; ".join(f"{k} {sv['mse'][k]:.4f} ({d['mean']:+.4f} {_ci(d['ci95_episodes'], 4)})"
                       for k, d in sv["minus_smolvla"].items())
     return (f"Against LeRobot's SmolVLA trained on the same episodes, steps ({sv['steps']}), batch, seed, lr schedule, "
-            f"chunk and image size (random-init SmolVLM with the tiny sizes, VLM trained as ADVLA's), held-out "
+            f"chunk and image size (random-init SmolVLM with the tiny sizes, VLM trained as ADVLA's; not matched: "
+            f"SmolVLA's tokenizer is SmolLM2's 49k one, ADVLA's the 260-token byte one, and each keeps its own "
+            f"normalization), trained in {sv.get('train_s', float('nan')):.0f} s vs ADVLA's {sv.get('advla_train_s', float('nan')):.0f} s, held-out "
             f"chunk MSE in raw action units on the same {sv['frames']} frames: SmolVLA {sv['mse']['smolvla']:.4f}; "
             f"{diffs} (minus SmolVLA, 95% CI over episodes).")
 
@@ -896,6 +910,8 @@ def main(argv=None) -> int:
             if (out / "smolvla_heldout.json").exists():
                 result["smolvla"] = json.loads((out / "smolvla_heldout.json").read_text())
                 result["smolvla"]["train_command"] = (out / "smolvla_train_command.txt").read_text().strip()
+                result["smolvla"]["train_s"] = _train_seconds(out / "smolvla_train.log")
+                result["smolvla"]["advla_train_s"] = _train_seconds(out / "train.log")
         common.finish_machine_info(info)
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))
