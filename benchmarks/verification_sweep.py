@@ -23,7 +23,14 @@ Stages (each writes into --out; `all` runs them in order, skipping what exists):
   smoothness); per-dimension contributions; the AR decode as a reference;
 - `sim`: per budget, MetaWorld success of every mode on the same paired seeds (LeRobot's `eval_policy`, see
   `sim_success.py`), Wilson CIs and paired differences;
-- `report`: JSON + markdown + one PNG (success vs steps per mode; verifier gain vs steps).
+- `latency`: per-chunk latency of `diffusion`, fixed M and adaptive M on held-out frames (interleaved);
+- `smolvla`: LeRobot's SmolVLA trained on the same episodes/steps/schedule, held-out chunk error of it and of
+  ADVLA's rules in raw action units;
+- `report`: JSON + markdown + one PNG (success vs steps per variant; verifier gain vs steps), and the block
+  between the README's VERIFICATION-SWEEP markers.
+
+`all` took about 2.5 h on the 2-core CPU box (recording 24 min, ADVLA training 35, SmolVLA 9, held-out analysis
+2-3 min per budget, simulation 15-25 min per budget, under load).
 """
 
 from __future__ import annotations
