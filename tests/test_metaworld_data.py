@@ -134,3 +134,24 @@ def test_resize_image_is_the_interpolate_call():
     assert torch.equal(md.resize_image(x, 128), want)
     assert torch.equal(md.resize_image(x[None], 128)[0], want)
     assert md.resize_image(x, 480) is x
+
+
+def test_multitask_recording_keeps_each_task_contiguous_with_its_own_instruction(tmp_path):
+    """Two tasks into one dataset: task i holds episodes i*n .. (i+1)*n - 1, every frame labelled with its task."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+
+    tasks = [TASK, "coffee-button-v3"]
+    summaries = md.record_metaworld_multitask(tasks, tmp_path / "mt", n_episodes=1, seed_start=22, max_steps=60,
+                                              image_size=32, frames_after_success=0, progress=False)
+    assert [s.task for s in summaries] == tasks and all(s.episodes == 1 for s in summaries)
+    ds = LeRobotDataset(summaries[0].repo_id, root=tmp_path / "mt")
+    assert ds.meta.total_episodes == 2 and ds.num_frames == sum(s.frames for s in summaries)
+    first, last = ds[0], ds[len(ds) - 1]
+    assert int(first["episode_index"]) == 0 and first["task"] == TASK_DESCRIPTIONS[TASK]
+    assert int(last["episode_index"]) == 1 and last["task"] == TASK_DESCRIPTIONS["coffee-button-v3"]
+    on_disk = json.loads((tmp_path / "mt" / md.SUMMARY_FILE).read_text())
+    assert [t["task"] for t in on_disk["tasks"]] == tasks
+    with pytest.raises(ValueError, match="distinct"):
+        md.record_metaworld_multitask([TASK, TASK], tmp_path / "dup", n_episodes=1, progress=False)
+    assert not (tmp_path / "dup").exists()
