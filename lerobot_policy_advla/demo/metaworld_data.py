@@ -202,71 +202,16 @@ def record_metaworld_dataset(
     `root` must not exist; if anything fails (or is interrupted) the half-written dataset is removed. `max_steps`
     (at most 500, the env's limit) bounds the expert's steps to success; seeds that do not succeed are skipped.
     `fps` is only the dataset's timestamp rate (80 = MetaworldEnv's render_fps). See the module docstring.
+    `meta/advla_recording.json` holds the summary itself (`record_metaworld_multitask` for several tasks).
     """
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    if root.exists():
-        raise FileExistsError(f"{root} already exists; LeRobotDataset.create needs a new directory")
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    if image_size < 1:
-        raise ValueError(f"image_size must be >= 1, got {image_size}")
-    if frames_after_success < 0:
-        raise ValueError(f"frames_after_success must be >= 0, got {frames_after_success}")
-
     start = time.perf_counter()
-    env = _make_recording_env(task)
-    limit = env._env.max_path_length  # 500: stepping further raises in metaworld
-    if not 1 <= max_steps <= limit:
-        env.close()
-        raise ValueError(f"max_steps must be in [1, {limit}], got {max_steps}")
-    repo_id = repo_id or f"local/metaworld_{task}"
-    summary = RecordSummary(
-        task=task,
-        task_description=env.task_description,
-        repo_id=repo_id,
-        root=str(root),
-        fps=fps,
-        image_size=image_size,
-        episodes=0,
-        frames=0,
-        successes=0,
-        attempts=0,
+    (summary,) = _record_tasks(
+        [task], root, n_episodes=n_episodes, seed_start=seed_start, image_size=image_size, fps=fps,
+        frames_after_success=frames_after_success, max_steps=max_steps, repo_id=repo_id or f"local/metaworld_{task}",
+        progress=progress, use_videos=use_videos, summary_json=lambda summaries: summaries[0].to_dict(),
+        wall_start=start,
     )
-    dataset: LeRobotDataset | None = None
-    bar = tqdm(total=n_episodes, desc=f"record {task}", unit="ep", disable=not progress)
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id=repo_id,
-            fps=fps,
-            features=dataset_features(image_size, use_videos),
-            root=root,
-            robot_type="sawyer",
-            use_videos=use_videos,
-            # only the reading backend; naming it skips the torchcodec probe (tracebacks without system FFmpeg)
-            video_backend="pyav",
-        )
-        _record_seeds(env, dataset, summary, n_episodes=n_episodes, seed_start=seed_start, max_steps=max_steps,
-                      frames_after_success=frames_after_success, limit=limit, bar=bar)
-        t0 = time.perf_counter()
-        dataset.finalize()
-        summary.write_s += time.perf_counter() - t0
-        summary.wall_s = time.perf_counter() - start
-        (root / SUMMARY_FILE).write_text(json.dumps(summary.to_dict(), indent=2))
-    except BaseException:
-        if dataset is not None:
-            # Close the parquet writers first: their __del__ would otherwise flush metadata into `root` after
-            # it has been removed, recreating it.
-            with contextlib.suppress(Exception):
-                dataset.finalize()
-        shutil.rmtree(root, ignore_errors=True)
-        raise
-    finally:
-        bar.close()
-        env.close()
     return summary
-
 
 def _record_seeds(env: MetaworldEnv, dataset: LeRobotDataset, summary: RecordSummary, *, n_episodes: int,
                   seed_start: int, max_steps: int, frames_after_success: int, limit: int, bar) -> None:
@@ -323,43 +268,68 @@ def record_metaworld_multitask(
     and the language says which task to do. Same conventions, checks and clean-up as `record_metaworld_dataset`;
     `meta/advla_recording.json` holds {"tasks": [one summary per task]}.
     """
+    if not tasks or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be a non-empty list of distinct MetaWorld tasks, got {tasks!r}")
+    return _record_tasks(
+        list(tasks), root, n_episodes=n_episodes, seed_start=seed_start, image_size=image_size, fps=fps,
+        frames_after_success=frames_after_success, max_steps=max_steps,
+        repo_id=repo_id or "local/metaworld_multitask", progress=progress, use_videos=use_videos,
+        summary_json=lambda summaries: {"tasks": [x.to_dict() for x in summaries]},
+    )
+
+
+def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: int, image_size: int, fps: int,
+                  frames_after_success: int, max_steps: int, repo_id: str, progress: bool, use_videos: bool,
+                  summary_json, wall_start: float | None = None) -> list[RecordSummary]:
+    """Both recorders: one dataset, the tasks one after the other; `summary_json(summaries)` is written to
+    SUMMARY_FILE. On any failure the half-written dataset is removed. A single task's `wall_s` counts from
+    `wall_start` to the end (dataset creation and finalize included); with several, each task's own loop."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"{root} already exists; LeRobotDataset.create needs a new directory")
-    if not tasks or len(set(tasks)) != len(tasks):
-        raise ValueError(f"tasks must be a non-empty list of distinct MetaWorld tasks, got {tasks!r}")
-    if n_episodes < 1 or image_size < 1 or frames_after_success < 0:
-        raise ValueError(
-            f"n_episodes >= 1, image_size >= 1 and frames_after_success >= 0 are required; got {n_episodes}, "
-            f"{image_size}, {frames_after_success}"
-        )
-    envs = [_make_recording_env(t) for t in tasks]
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if image_size < 1:
+        raise ValueError(f"image_size must be >= 1, got {image_size}")
+    if frames_after_success < 0:
+        raise ValueError(f"frames_after_success must be >= 0, got {frames_after_success}")
+    envs = []
     dataset: LeRobotDataset | None = None
     summaries: list[RecordSummary] = []
     bar = tqdm(total=n_episodes * len(tasks), desc="record " + ",".join(tasks), unit="ep", disable=not progress)
     try:
-        dataset = LeRobotDataset.create(
-            repo_id=repo_id or "local/metaworld_multitask", fps=fps, features=dataset_features(image_size, use_videos),
-            root=root, robot_type="sawyer", use_videos=use_videos, video_backend="pyav",
-        )
-        for task, env in zip(tasks, envs, strict=True):
-            limit = env._env.max_path_length
+        for task in tasks:
+            envs.append(_make_recording_env(task))
+            limit = envs[-1]._env.max_path_length  # 500: stepping further raises in metaworld
             if not 1 <= max_steps <= limit:
                 raise ValueError(f"max_steps must be in [1, {limit}], got {max_steps}")
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id, fps=fps, features=dataset_features(image_size, use_videos), root=root,
+            robot_type="sawyer", use_videos=use_videos,
+            # only the reading backend; naming it skips the torchcodec probe (tracebacks without system FFmpeg)
+            video_backend="pyav",
+        )
+        for task, env in zip(tasks, envs, strict=True):
             start = time.perf_counter()
-            summary = RecordSummary(task=task, task_description=env.task_description, repo_id=dataset.repo_id,
+            summary = RecordSummary(task=task, task_description=env.task_description, repo_id=repo_id,
                                     root=str(root), fps=fps, image_size=image_size, episodes=0, frames=0,
                                     successes=0, attempts=0)
             _record_seeds(env, dataset, summary, n_episodes=n_episodes, seed_start=seed_start, max_steps=max_steps,
-                          frames_after_success=frames_after_success, limit=limit, bar=bar)
+                          frames_after_success=frames_after_success, limit=env._env.max_path_length, bar=bar)
             summary.wall_s = time.perf_counter() - start
             summaries.append(summary)
+        t0 = time.perf_counter()
         dataset.finalize()
-        (root / SUMMARY_FILE).write_text(json.dumps({"tasks": [x.to_dict() for x in summaries]}, indent=2))
+        summaries[-1].write_s += time.perf_counter() - t0
+        if wall_start is not None and len(summaries) == 1:
+            summaries[0].wall_s = time.perf_counter() - wall_start
+        (root / SUMMARY_FILE).write_text(json.dumps(summary_json(summaries), indent=2))
     except BaseException:
         if dataset is not None:
+            # Close the parquet writers first: their __del__ would otherwise flush metadata into `root` after
+            # it has been removed, recreating it.
             with contextlib.suppress(Exception):
                 dataset.finalize()
         shutil.rmtree(root, ignore_errors=True)
@@ -369,7 +339,6 @@ def record_metaworld_multitask(
         for env in envs:
             env.close()
     return summaries
-
 
 def _record_episode(
     env: MetaworldEnv,
