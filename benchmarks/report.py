@@ -34,15 +34,20 @@ def section(results: Path, readme_dir: Path) -> str:
     return "\n\n".join(parts) if parts else "_No measurements recorded yet._"
 
 
-def update(readme: Path, results: Path) -> str:
-    text = readme.read_text()
-    if BEGIN not in text or END not in text:
-        raise SystemExit(f"{readme} has no {BEGIN} ... {END} markers; add them where the Results belong.")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    new = f"{head}{BEGIN}\n\n{section(results, readme.parent)}\n\n{END}{tail}"
-    readme.write_text(new)
+def replace_between(path: Path, begin: str, end: str, body: str) -> str:
+    """Rewrite the text between the `begin` and `end` marker lines of `path` (markers kept); returns the file."""
+    text = path.read_text()
+    if begin not in text or end not in text:
+        raise SystemExit(f"{path} has no {begin} ... {end} markers; add them where the block belongs.")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    new = f"{head}{begin}\n{body}\n{end}{tail}"
+    path.write_text(new)
     return new
+
+
+def update(readme: Path, results: Path) -> str:
+    return replace_between(readme, BEGIN, END, f"\n{section(results, readme.parent)}\n")
 
 
 def main(argv=None) -> int:

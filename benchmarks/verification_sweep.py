@@ -128,8 +128,6 @@ def smolvla_train_command(out: Path, steps: int = STEPS) -> list[str]:
 
 
 def stage_smolvla_train(out: Path, steps: int) -> None:
-    import subprocess
-
     from lerobot_policy_advla import ADVLAConfig
 
     if (out / "smolvla_train" / "checkpoints" / "last").exists():
@@ -138,28 +136,26 @@ def stage_smolvla_train(out: Path, steps: int) -> None:
     if not (out / "smolvlm_tiny" / "config.json").exists():
         common.write_smolvlm_folder(out / "smolvlm_tiny", "tiny", common.smolvlm_tokenizer(),
                                     ADVLAConfig(tiny_image_size=128))
-    cmd = smolvla_train_command(out, steps)
-    (out / "smolvla_train_command.txt").write_text(" ".join(cmd) + "\n")
-    t0 = time.perf_counter()
-    with open(out / "smolvla_train.log", "wb") as log:
-        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
-                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"})
-    print(f"smolvla: {steps} steps in {time.perf_counter() - t0:.0f} s")
+    _run_lerobot_train(smolvla_train_command(out, steps), out, "smolvla_train")
 
 
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
-    import subprocess
-
     if checkpoint_dir(out, steps).exists():
         print(f"train: {checkpoint_dir(out, steps)} exists, kept")
         return
-    cmd = train_command(out, steps, save_freq)
-    (out / "train_command.txt").write_text(" ".join(cmd) + "\n")
+    _run_lerobot_train(train_command(out, steps, save_freq), out, "train")
+
+
+def _run_lerobot_train(cmd: list[str], out: Path, name: str) -> None:
+    """Run a lerobot-train command with one torch thread; <out>/<name>_command.txt and <out>/<name>.log."""
+    import subprocess
+
+    (out / f"{name}_command.txt").write_text(" ".join(cmd) + "\n")
     t0 = time.perf_counter()
-    with open(out / "train.log", "wb") as log:
+    with open(out / f"{name}.log", "wb") as log:
         subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
                        env={**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"})
-    print(f"train: {steps} steps in {time.perf_counter() - t0:.0f} s")
+    print(f"{name}: {time.perf_counter() - t0:.0f} s")
 
 
 # ---- held-out frames: the same drafts under every scoring rule ---------------------------------------------
@@ -266,11 +262,17 @@ def _masked_sum(lp: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def consensus(drafts: np.ndarray) -> np.ndarray:
-    """Minus each draft's mean squared distance to the other drafts of its frame: (N, M, H, A) -> (N, M)."""
-    N, M = drafts.shape[:2]
-    flat = drafts.reshape(N, M, -1)
-    d2 = ((flat[:, :, None] - flat[:, None]) ** 2).mean(-1)  # (N, M, M)
-    return -d2.sum(-1) / max(M - 1, 1)
+    """The policy's `verifier.consensus_scores` on numpy drafts (N, M, H, A) -> (N, M), float64."""
+    from lerobot_policy_advla.verifier import consensus_scores
+
+    return consensus_scores(torch.from_numpy(drafts).double()).numpy()
+
+
+def spread(drafts: np.ndarray) -> np.ndarray:
+    """The policy's `verifier.draft_spread` (what `draft_agreement` is compared with): (N, M, H, A) -> (N,)."""
+    from lerobot_policy_advla.verifier import draft_spread
+
+    return draft_spread(torch.from_numpy(drafts).double()).numpy()
 
 
 def _one_hot_choice(score: np.ndarray, drafts: np.ndarray) -> np.ndarray:
@@ -349,7 +351,7 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
             # > 0: a higher score goes with a lower error (n/a for rules that only name the chosen draft)
             "rank_corr_with_error": float("nan") if np.isin(score, (0.0, 1.0)).all() else -_spearman(score, errors),
         }
-    mean_score = rows and rule_scores(a)["mean (paper)"]
+    mean_score = scores["mean (paper)"]
     flat = a["drafts"].reshape(N, M, -1)
     magnitude = np.abs(flat).mean(-1)
     smooth = (np.diff(a["drafts"], n=2, axis=2) ** 2).mean((2, 3))
@@ -357,7 +359,7 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
                for f, v in (("magnitude", magnitude), ("text_length", a["text_len"].astype(float)),
                             ("roughness", smooth))}
     texts_distinct = distinct_texts(a["drafts"])
-    spread = -consensus(a["drafts"]).mean(1) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
+    half_spread = spread(a["drafts"]) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
     ar_valid = a["ar_valid"].astype(bool)
     return {
         "frames": N, "episodes": int(np.unique(a["episode"]).size), "num_drafts": M,
@@ -370,24 +372,24 @@ def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
         "rules": rows,
         "score_drivers_rank_corr": drivers,
         "distinct_drafts_mean": float(np.mean(texts_distinct)),
-        "draft_spread_mean": float(spread.mean()), "oracle_gap_mean": float((expected_random - oracle).mean()),
+        "draft_spread_mean": float(half_spread.mean()), "oracle_gap_mean": float((expected_random - oracle).mean()),
         "dimension_share_of_score_variance": dimension_shares(a),
-        "per_task": per_task_mse(a),
-        "adaptive": adaptive_rows(a),
+        "per_task": per_task_mse(a, mean_score),
+        "adaptive": adaptive_rows(a, mean_score),
     }
 
 
-def adaptive_rows(a: dict[str, np.ndarray], m0: int = 2, rule: str = "mean (paper)") -> list[dict]:
+def adaptive_rows(a: dict[str, np.ndarray], score: np.ndarray, m0: int = 2) -> list[dict]:
     """Adaptive M replayed on the same drafts: stop after m0 when their spread <= tau (execute draft 0), else
-    verify all M with `rule`. Per tau: share stopped, drafts per chunk, MSE against fixed M with a paired CI."""
+    verify all M by `score` (N, M). Per tau: share stopped, drafts per chunk, MSE against fixed M with a paired CI."""
     errors = a["errors"]
     N, M = errors.shape
-    spread = -consensus(a["drafts"][:, :m0]).mean(1)  # = verifier.draft_spread of the first m0 drafts
-    fixed = errors[np.arange(N), np.argmax(rule_scores(a)[rule], axis=1)]
+    first = spread(a["drafts"][:, :m0])
+    fixed = errors[np.arange(N), np.argmax(score, axis=1)]
     rows = []
     for q in (0.5, 0.67, 0.8, 0.9):
-        tau = float(np.quantile(spread, q))
-        stop = spread <= tau
+        tau = float(np.quantile(first, q))
+        stop = first <= tau
         err = np.where(stop, errors[:, 0], fixed)
         d = err - fixed
         rows.append({"quantile": q, "tau": tau, "stopped": float(stop.mean()),
@@ -423,9 +425,8 @@ def dimension_shares(a: dict[str, np.ndarray]) -> list[float]:
     return [float(v / max(var.sum(), 1e-12)) for v in var]
 
 
-def per_task_mse(a: dict[str, np.ndarray]) -> dict:
+def per_task_mse(a: dict[str, np.ndarray], paper: np.ndarray) -> dict:
     out = {}
-    paper = rule_scores(a)["mean (paper)"]
     for i, name in enumerate(a["task_names"].tolist()):
         sel = a["task"] == i
         e = a["errors"][sel]
@@ -802,12 +803,9 @@ def smolvla_line(sv: dict) -> str:
 
 
 def update_readme(readme: Path, summary: str) -> None:
-    text = readme.read_text()
-    if README_BEGIN not in text or README_END not in text:
-        raise SystemExit(f"{readme} has no {README_BEGIN} ... {README_END} markers")
-    head, rest = text.split(README_BEGIN, 1)
-    _, tail = rest.split(README_END, 1)
-    readme.write_text(f"{head}{README_BEGIN}\n{summary}\n{README_END}{tail}")
+    from report import replace_between
+
+    replace_between(readme, README_BEGIN, README_END, summary)
 
 
 def _fmt(x) -> str:

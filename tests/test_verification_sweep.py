@@ -53,7 +53,8 @@ def test_episode_split_holds_out_the_last_episodes_of_every_task():
 
 
 def test_adaptive_replay_stops_on_its_quantile_share_and_counts_drafts():
-    rows = vs.adaptive_rows(_arrays(True))
+    a = _arrays(True)
+    rows = vs.adaptive_rows(a, vs.rule_scores(a)["mean (paper)"])
     assert [r["quantile"] for r in rows] == [0.5, 0.67, 0.8, 0.9]
     assert all(abs(r["stopped"] - r["quantile"]) < 0.05 for r in rows)
     assert all(r["drafts_per_chunk"] == pytest.approx(2 * r["stopped"] + 8 * (1 - r["stopped"])) for r in rows)
