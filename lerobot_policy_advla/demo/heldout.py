@@ -17,27 +17,13 @@ import torch
 @torch.no_grad()
 def heldout_chunk_error(checkpoint: Path, dataset_root: Path, repo_id: str, episodes: list[int], *,
                         max_frames: int = 64, batch_size: int = 8, seed: int = 0) -> dict[str, float]:
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
+    from .verifier_analysis import heldout_batches
 
-    from ..modeling_advla import ADVLAPolicy
-
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    policy = ADVLAPolicy.from_pretrained(checkpoint).eval()
-    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint),
-                                      preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes).fps
-    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
-                        delta_timestamps={"action": [i / fps for i in range(cfg.chunk_size)]})
-    indices = list(range(0, len(ds), max(1, len(ds) // max_frames)))[:max_frames]
+    policy, batches = heldout_batches(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
+                                      batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
     preds, targets, valids = [], [], []
-    for start in range(0, len(indices), batch_size):
-        items = [ds[i] for i in indices[start : start + batch_size]]
-        batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
-        batch["task"] = [it["task"] for it in items]
-        batch = pre(batch)
+    for batch in batches:
         preds.append(policy.predict_action_chunk(batch, generator=gen))  # (B, H, A) normalized
         targets.append(batch["action"])
         valids.append((~batch["action_is_pad"])[..., None].float())  # (B, H, 1)
@@ -48,8 +34,8 @@ def heldout_chunk_error(checkpoint: Path, dataset_root: Path, repo_id: str, epis
 
     best_constant = (target * valid).sum((0, 1)) / valid.sum((0, 1))  # (A,)
     return {
-        "frames": len(indices),
-        "inference_mode": cfg.inference_mode,
+        "frames": int(target.shape[0]),
+        "inference_mode": policy.config.inference_mode,
         "mse_policy": mse(pred),
         "mse_zero_action": mse(torch.zeros_like(target)),
         "mse_best_constant": mse(best_constant.expand_as(target)),

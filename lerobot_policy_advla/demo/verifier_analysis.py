@@ -80,6 +80,34 @@ def selection_summary(perplexity: torch.Tensor, error: torch.Tensor, chosen: tor
     }
 
 
+def heldout_batches(checkpoint: Path, dataset_root: Path, repo_id: str, episodes: list[int], *, max_frames: int,
+                    batch_size: int):
+    """(policy, preprocessed batches) for frames of `episodes` with their action chunks, through the checkpoint's
+    own processors on the CPU. `max_frames` frames evenly spaced over all frames of `episodes` (every episode
+    contributes, not only the first ones); each batch holds `action` and `action_is_pad` (normalized)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from ..modeling_advla import ADVLAPolicy
+
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    policy = ADVLAPolicy.from_pretrained(checkpoint).eval()
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint),
+                                      preprocessor_overrides={"device_processor": {"device": "cpu"}})
+    fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes).fps
+    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
+                        delta_timestamps={"action": [i / fps for i in range(cfg.chunk_size)]})
+    indices = torch.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().long().unique().tolist()
+    batches = []
+    for start in range(0, len(indices), batch_size):
+        items = [ds[i] for i in indices[start : start + batch_size]]
+        batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
+        batch["task"] = [it["task"] for it in items]
+        batches.append(pre(batch))
+    return policy, batches
+
+
 @torch.no_grad()
 def analyze_verifier(
     checkpoint: Path,
@@ -93,28 +121,11 @@ def analyze_verifier(
     seed: int = 0,
 ) -> VerifierStats:
     """Draft and verify on frames of `episodes` (held out from training) with the checkpoint's processors."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from ..modeling_advla import ADVLAPolicy
-
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    policy = ADVLAPolicy.from_pretrained(checkpoint).eval()
-    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint),
-                                      preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    meta_fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes).fps
-    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
-                        delta_timestamps={"action": [i / meta_fps for i in range(cfg.chunk_size)]})
-    # evenly spaced over all frames, so every held-out episode contributes (not the first ones only)
-    indices = torch.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().long().unique().tolist()
+    policy, batches = heldout_batches(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
+                                      batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
     ppl_rows, err_rows, chosen = [], [], []
-    for start in range(0, len(indices), batch_size):
-        items = [ds[i] for i in indices[start : start + batch_size]]
-        batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
-        batch["task"] = [it["task"] for it in items]
-        batch = pre(batch)
+    for batch in batches:
         images = policy._images(batch)
         ids, mask = policy._prompt(batch)
         out = policy.model.sample_actions(images, ids, mask, mode="adv", num_drafts=num_drafts, generator=gen)
