@@ -615,34 +615,45 @@ def stage_latency(out: Path, args) -> dict:
 
     step = args.latency_budget
     policy, pre = load_policy(checkpoint_dir(out, step), "cpu")
-    model = policy.model
     batches = load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
     variants = {"diffusion": {"inference_mode": "diffusion", "adaptive_drafts": 0},
                 f"adv M={args.num_drafts}": {"inference_mode": "adv", "adaptive_drafts": 0},
                 f"adv adaptive (2 first, tau={args.agreement:g})": {"inference_mode": "adv", "adaptive_drafts": 2,
                                                                     "draft_agreement": args.agreement}}
+    rows = time_variants(policy, pre, batches, variants, args.latency_rounds, args.num_drafts)
+    base = rows["diffusion"]["mean_ms"]
+    for r in rows.values():
+        r["mean_vs_diffusion"] = r["mean_ms"] / base
+    return {"checkpoint_step": step, "frames": len(batches), "rounds": args.latency_rounds, "variants": rows}
+
+
+@torch.no_grad()
+def time_variants(policy, pre, batches: list[dict], variants: dict[str, dict], rounds: int, num_drafts: int) -> dict:
+    """Per-chunk latency of each variant (policy config overrides) on the same frames (batch 1): every frame runs
+    every variant once per round, in a rotated order (interleaved), with the same generator seed per frame."""
+    model = policy.model
+    defaults = {k: getattr(model.config, k) for o in variants.values() for k in o}  # unset keys keep these
     times: dict[str, list[float]] = {k: [] for k in variants}
     drafts: dict[str, list[int]] = {k: [] for k in variants}
     names = list(variants)
-    for r in range(args.latency_rounds):
+    for r in range(rounds):
         for i, raw in enumerate(batches):
             batch = pre(dict(raw))
             images, (ids, mask) = policy._images(batch), policy._prompt(batch)
             for j in range(len(names)):
                 name = names[(i + j + r) % len(names)]
-                for k, v in variants[name].items():
+                for k, v in {**defaults, **variants[name]}.items():
                     setattr(model.config, k, v)
                 gen = torch.Generator().manual_seed(1000 * r + i)
                 t0 = time.perf_counter()
-                res = model.sample_actions(images, ids, mask, num_drafts=args.num_drafts, generator=gen)
+                res = model.sample_actions(images, ids, mask, num_drafts=num_drafts, generator=gen)
                 times[name].append(1000 * (time.perf_counter() - t0))
                 drafts[name].append(int(res.num_drafted[0]) if res.num_drafted is not None else 1)
     rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "calls": len(v),
                 "drafts_per_chunk": float(np.mean(drafts[k])), "overrides": variants[k]} for k, v in times.items()}
-    base = rows["diffusion"]["mean_ms"]
-    for r in rows.values():
-        r["mean_vs_diffusion"] = r["mean_ms"] / base
-    return {"checkpoint_step": step, "frames": len(batches), "rounds": args.latency_rounds, "variants": rows}
+    for k, v in defaults.items():
+        setattr(model.config, k, v)
+    return rows
 
 
 # ---- report --------------------------------------------------------------------------------------------------

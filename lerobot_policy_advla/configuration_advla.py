@@ -23,6 +23,7 @@ ArFallback = Literal["diffusion", "error"]
 ActionFrame = Literal["absolute", "chunk_relative"]
 DType = Literal["float32", "bfloat16"]
 Drafter = Literal["flow", "masked", "both"]
+VerifyHead = Literal["none", "value"]
 
 
 def _check_choice(name: str, value: object, literal: object) -> None:
@@ -122,6 +123,25 @@ class ADVLAConfig(PreTrainedConfig):
         mdm_remask: None: committed tokens are final. A probability in (0, 1): committed tokens whose
             probability falls below it compete again for commitment (secondary re-masking).
         mdm_temperature: Sampling temperature of the masked drafts (Gumbel-max); 0 = greedy (all M identical).
+
+        verify_rounds: R, multi-round verification (0 = off, plain draft-and-verify). After each verification the
+            best `verify_keep` drafts are re-noised to flow time `renoise_time` (x = t_r * noise + (1 - t_r) *
+            draft, SDEdit-style), re-integrated over the remaining round(t_r * num_steps) Euler steps into M new
+            drafts, and verified again over the same prefix cache; the best of every draft verified is executed.
+        verify_keep: k, the drafts kept per round (1 <= k <= num_drafts).
+        renoise_time: t_r in (0, 1]: how far a kept draft is pushed back towards noise (1 = a fresh draft).
+        verify_head: ``none`` or ``value``: a learned verification head (verify_head.py) on the VLM's prefix
+            states and a draft, trained on the expert's own drafts to predict each one's error to the
+            demonstration. Selection then ranks drafts by LM score + `verify_head_weight` * head score.
+        verify_head_weight: w in score = mean log p(text) + w * head score (head score = minus the predicted log
+            error); 0 = the paper's score (the head is trained and logged only).
+        verify_lm: False ranks drafts by the head alone and skips the LM's verify pass (needs a head).
+        verify_head_loss_weight: nu in L = L_AR + lambda L_FM (+ mu L_MDM) + nu L_head.
+        verify_head_only: Train the head alone (backbone, expert and masked head frozen, the loss is nu L_head):
+            adds a head to a trained checkpoint (`--policy.path=... --policy.verify_head=value`).
+        verify_head_train_drafts: Drafts per training sample the head learns from (no-grad Euler integrations of
+            the current expert; their spread is what the head learns to rank).
+        verify_head_hidden_size, verify_head_num_layers, verify_head_num_heads: The head's size.
     """
 
     # Input / output structure
@@ -210,6 +230,20 @@ class ADVLAConfig(PreTrainedConfig):
     mdm_remask: float | None = None
     mdm_temperature: float = 1.0
 
+    # Verification extensions (issue 13): multi-round verification, a learned verification head
+    verify_rounds: int = 0
+    verify_keep: int = 2
+    renoise_time: float = 0.5
+    verify_head: VerifyHead = "none"
+    verify_head_weight: float = 1.0
+    verify_lm: bool = True
+    verify_head_loss_weight: float = 1.0
+    verify_head_only: bool = False
+    verify_head_train_drafts: int = 4
+    verify_head_hidden_size: int = 128
+    verify_head_num_layers: int = 2
+    verify_head_num_heads: int = 4
+
     # Hub: off by default so `lerobot-train` does not demand a repo_id (LeRobot's default is True).
     push_to_hub: bool = False
 
@@ -262,6 +296,7 @@ class ADVLAConfig(PreTrainedConfig):
         if not self.vlm_model_name:
             raise ValueError("`vlm_model_name` must be a Hub id, a local folder or 'tiny'. Got an empty string.")
         self._validate_masked_drafter()
+        self._validate_verify_extensions()
 
     def _validate_masked_drafter(self) -> None:
         _check_choice("drafter", self.drafter, Drafter)
@@ -273,6 +308,41 @@ class ADVLAConfig(PreTrainedConfig):
         if self.mdm_remask is not None and not 0 < self.mdm_remask < 1:
             raise ValueError(
                 f"`mdm_remask` must be None (off) or a probability threshold in (0, 1). Got {self.mdm_remask!r}."
+            )
+
+    def _validate_verify_extensions(self) -> None:
+        _check_choice("verify_head", self.verify_head, VerifyHead)
+        for name in ("verify_rounds", "verify_head_weight", "verify_head_loss_weight"):
+            _check_positive(name, getattr(self, name), allow_zero=True)
+        for name in ("verify_head_hidden_size", "verify_head_num_layers", "verify_head_num_heads"):
+            _check_positive(name, getattr(self, name))
+        if not 1 <= self.verify_keep <= self.num_drafts:
+            raise ValueError(
+                f"`verify_keep` must be in [1, num_drafts={self.num_drafts}] (the drafts kept per verification "
+                f"round). Got {self.verify_keep!r}."
+            )
+        if not 0 < self.renoise_time <= 1:
+            raise ValueError(f"`renoise_time` must be in (0, 1] (1 re-drafts from pure noise). Got {self.renoise_time!r}.")
+        if self.verify_rounds and self.selection == "draft_mean":
+            raise ValueError(
+                "`verify_rounds` needs verified drafts, but selection='draft_mean' never verifies. Set "
+                "--policy.verify_rounds=0 or another --policy.selection."
+            )
+        if self.verify_head_hidden_size % self.verify_head_num_heads:
+            raise ValueError(
+                f"`verify_head_hidden_size` must be divisible by `verify_head_num_heads`. Got "
+                f"{self.verify_head_hidden_size} and {self.verify_head_num_heads}."
+            )
+        if self.verify_head == "none" and (not self.verify_lm or self.verify_head_only):
+            field = "verify_lm=false" if not self.verify_lm else "verify_head_only=true"
+            raise ValueError(
+                f"`{field}` needs a learned verification head, and verify_head='none'. Add "
+                "--policy.verify_head=value (and train it), or drop the flag."
+            )
+        if self.verify_head != "none" and self.verify_head_train_drafts < 2:
+            raise ValueError(
+                "`verify_head_train_drafts` must be >= 2: the head learns how drafts of one observation differ. "
+                f"Got {self.verify_head_train_drafts!r}."
             )
 
     @property

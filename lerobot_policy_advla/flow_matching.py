@@ -15,7 +15,8 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-__all__ = ["euler_integrate", "sample_time_beta", "interpolate", "velocity_target", "masked_mse", "sample_noise"]
+__all__ = ["euler_integrate", "integrate_from", "sample_time_beta", "interpolate", "velocity_target", "masked_mse",
+           "sample_noise"]
 
 
 def interpolate(actions: Tensor, noise: Tensor, t: Tensor) -> Tensor:
@@ -43,3 +44,15 @@ def sample_noise(shape: tuple[int, ...], *, device, dtype=torch.float32, generat
     """Standard normal noise, reproducible with `generator` (drawn on the generator's device, then moved)."""
     gen_device = generator.device if generator is not None else device
     return torch.randn(shape, generator=generator, device=gen_device, dtype=dtype).to(device)
+
+
+def integrate_from(denoise_fn, x_t: Tensor, t_start: float, num_steps: int) -> Tensor:
+    """Euler integration from t = `t_start` (in (0, 1]) down to 0 in `num_steps` steps of size t_start/num_steps.
+
+    LeRobot's `euler_integrate` always starts at t = 1; here it runs on the rescaled time s = t / t_start, whose
+    velocity is t_start * v(x, t_start * s). With t_start = 1 this is `euler_integrate` itself; with
+    t_start = k / n and k steps it visits exactly the last k times of an n-step integration.
+    """
+    if not 0 < t_start <= 1:
+        raise ValueError(f"t_start must be in (0, 1]. Got {t_start!r}.")
+    return euler_integrate(lambda x, s: t_start * denoise_fn(x, s * t_start), x_t, num_steps)

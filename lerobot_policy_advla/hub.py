@@ -46,7 +46,8 @@ _NOT_ON_CLI = {"type", "input_features", "output_features", "device", "pretraine
 # Draft/verify settings shown in the card, in this order (all are inference-time: overridable at eval).
 DRAFT_VERIFY_FIELDS = ("inference_mode", "num_drafts", "num_steps", "selection", "selection_k", "verify_score",
                        "adaptive_drafts", "draft_agreement", "action_codec", "fast_scale", "codec_num_bins",
-                       "max_action_tokens", "ar_invalid_fallback")
+                       "max_action_tokens", "ar_invalid_fallback", "verify_rounds", "verify_keep", "renoise_time",
+                       "verify_head", "verify_head_weight", "verify_lm")
 
 
 @dataclass(frozen=True)
@@ -237,6 +238,7 @@ def card_context(
         fm_loss_weight=config.fm_loss_weight,
         drafter=describe_drafter(config),
         mdm_loss_weight=None if config.drafter == "flow" else config.mdm_loss_weight,
+        head_loss_weight=None if getattr(config, "verify_head", "none") == "none" else config.verify_head_loss_weight,
         dtype=config.dtype,
         use_peft=bool(cfg is not None and cfg.peft is not None) or config.use_peft,
         train_command=train_command(config, cfg, dataset_repo_id),
@@ -306,7 +308,7 @@ loaded (a Hub repo id, or the same local path).
 
 - **Base VLM:** {{ base_vlm.description }}
 - **Action chunk:** {{ chunk_size }} steps predicted, {{ n_action_steps }} executed per query
-- **Training loss:** L = L_AR + {{ fm_loss_weight }} * L_FM{% if mdm_loss_weight is not none %} + {{ mdm_loss_weight }} * L_MDM{% endif %} (one VLM forward)
+- **Training loss:** L = L_AR + {{ fm_loss_weight }} * L_FM{% if mdm_loss_weight is not none %} + {{ mdm_loss_weight }} * L_MDM{% endif %}{% if head_loss_weight is not none %} + {{ head_loss_weight }} * L_head (learned verification head){% endif %} (one VLM forward)
 - **Drafter:** {{ drafter }}
 - **Precision:** `{{ dtype }}`
 {% if robot_type %}- **Robot type:** `{{ robot_type }}`

@@ -35,7 +35,8 @@ from .expert import ActionExpert, ExpertContext
 from .image_ops import resize_with_pad
 from .masked_head import MaskedActionHead
 from .textual_fast import make_codec
-from .verifier import draft_spread, select_drafts, sequence_scores, token_logprobs
+from .verifier import draft_errors, draft_spread, relative_error_loss, select_drafts, sequence_scores, token_logprobs
+from .verify_head import DraftValueHead
 
 logger = logging.getLogger(__name__)
 
@@ -109,6 +110,7 @@ class Prefix:
     next_position: Tensor  # (B,) position id of the first action token
     last_logits: Tensor  # (B, V) logits at the last prefix position (predict the first action token)
     context: ExpertContext  # the expert's cross-attention K/V of f_c
+    head_context: ExpertContext | None = None  # the learned verification head's K/V of f_c (verify_head != none)
 
 
 @dataclass
@@ -123,6 +125,8 @@ class ADVLAOutput:
     num_drafted: Tensor | None = None  # (B,) drafts made per sample (adv; < num_drafts where adaptive M stopped)
     agreed: Tensor | None = None  # (B,) adaptive M: the first drafts agreed, the first one was executed unverified
     fallback: Tensor | None = None  # (B,) ar mode: True = invalid text, `actions` is a flow draft instead
+    head_scores: Tensor | None = None  # (B, M) the learned head's score of each draft (minus its predicted log error)
+    verify_passes: int = 0  # verification passes run (1 + verify_rounds in adv mode, 0 without a verify pass)
 
 
 class ADVLAModel(nn.Module):
@@ -160,6 +164,11 @@ class ADVLAModel(nn.Module):
             masked_head = config.drafter != "flow"
         n_block = config.chunk_size * action_dim
         self.mdm = MaskedActionHead(config.mdm_num_bins, n_block, backbone.hidden_size) if masked_head else None
+        self.verify_head = None if config.verify_head == "none" else DraftValueHead(
+            action_dim=action_dim, horizon=config.chunk_size, context_dim=backbone.hidden_size,
+            hidden_size=config.verify_head_hidden_size, num_layers=config.verify_head_num_layers,
+            num_heads=config.verify_head_num_heads,
+        )
         self.rtc_processor = None
         self._grammar_vocab: list[tuple[int, str]] | None = None
         self._grammar_ids: dict[torch.device, Tensor] = {}  # grammar_vocab's ids as a tensor, per device
@@ -191,6 +200,7 @@ class ADVLAModel(nn.Module):
             next_position=pad_mask.long().sum(-1),  # (B,)
             last_logits=self.backbone.lm_logits(hidden[:, -1]),  # (B, V): prompt is left padded
             context=self.expert.encode_context(hidden, pad_mask),
+            head_context=None if self.verify_head is None else self.verify_head.encode_context(hidden, pad_mask),
         )
 
     # ---- action text --------------------------------------------------------------------------------------
@@ -311,7 +321,31 @@ class ADVLAModel(nn.Module):
         with torch.no_grad():
             acc = ((logits.argmax(-1) == act_ids) & act_mask).sum() / act_mask.sum().clamp_min(1)
         out = {"loss_ar": loss_ar, "loss_fm": loss_fm, "ar_token_acc": acc, "action_text_len": act_mask.sum(1).float().mean()}
+        if self.verify_head is not None:
+            out.update(self.verify_head_loss(hidden[:, :P], prefix_mask, ctx, actions, action_is_pad))
         return out if self.config.drafter == "flow" else {**out, **mdm_out}
+
+    def verify_head_loss(self, f_c: Tensor, prefix_mask: Tensor, ctx: ExpertContext, actions: Tensor,
+                         action_is_pad: Tensor | None) -> dict[str, Tensor]:
+        """L_head: the head predicts how the errors of the expert's own drafts of each sample differ.
+
+        f_c (B, P, D) prefix states, ctx the expert's context of them; actions (B, H, A) the demonstration. The
+        `verify_head_train_drafts` drafts are no-grad Euler integrations of the current expert (what the head
+        will rank at inference); only the head gets gradients. Also logs `head_pair_acc`: the share of draft
+        pairs the head orders like their true errors (0.5 = chance).
+        """
+        B, m = actions.shape[0], self.config.verify_head_train_drafts
+        with torch.no_grad():
+            x1 = torch.randn(B * m, self.horizon, self.action_dim, device=actions.device, dtype=actions.dtype)
+            drafts = fm.euler_integrate(lambda x_t, t: self.expert(x_t, t, ctx), x1, self.config.num_steps)
+            drafts = drafts.reshape(B, m, self.horizon, self.action_dim)
+            errors = draft_errors(drafts, actions, action_is_pad)  # (B, m)
+        pred = self.verify_head(drafts, self.verify_head.encode_context(f_c, prefix_mask))  # (B, m)
+        with torch.no_grad():
+            later = torch.triu(torch.ones(m, m, dtype=torch.bool, device=pred.device), diagonal=1)
+            agree = (pred[:, :, None] < pred[:, None, :]) == (errors[:, :, None] < errors[:, None, :])  # (B, m, m)
+            pair_acc = agree[:, later].float().mean()
+        return {"loss_head": relative_error_loss(pred, errors), "head_pair_acc": pair_acc}
 
     # ---- masked-diffusion drafter (drafter = masked | both; math in masked_diffusion.py) ---------------------
 
@@ -516,6 +550,11 @@ class ADVLAModel(nn.Module):
         if mode == "ar":
             return self.decode_ar(prefix, noise=noise, generator=generator)
         M = 1 if mode == "diffusion" else (num_drafts or c.num_drafts)
+        if mode == "adv" and c.verify_rounds and self.rtc_enabled() and rtc_kwargs.get("prev_chunk_left_over") is not None:
+            raise ValueError(
+                "`verify_rounds` > 0 re-integrates drafts without RTC guidance, so it cannot run with RTC (the refined "
+                "drafts would ignore the previous chunk). Use --policy.verify_rounds=0 with --inference.type=rtc."
+            )
         if mode == "adv" and c.adaptive_drafts and c.adaptive_drafts < M:
             return self._sample_adaptive(prefix, M, noise=noise, generator=generator, **rtc_kwargs)
         # 2. draft M chunks in one batch
@@ -525,12 +564,60 @@ class ADVLAModel(nn.Module):
         # 3-5. render, verify all drafts in one pass over the cached prefix, select the continuous chunk
         return self._verify_and_select(prefix, drafts, generator)
 
+    def score_drafts(self, prefix: Prefix, drafts: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The selection score of every draft (B, M, H, A) -> (B, M) (higher = executed), and the head's part.
+
+        score = mean log p(text) (the verify pass, `verify`) + verify_head_weight * head score, where the head
+        score is minus the head's predicted log error; without a head it is the verify pass alone, with
+        `verify_lm=False` the head alone (no verify pass is run).
+        """
+        c = self.config
+        head = None if self.verify_head is None else -self.verify_head(drafts, prefix.head_context)  # (B, M)
+        if not c.verify_lm:
+            return head, head
+        lm = self.verify(prefix, drafts)  # (B, M)
+        if head is None or c.verify_head_weight == 0:
+            return lm, head
+        return lm + c.verify_head_weight * head.to(lm.dtype), head
+
+    def refine_rounds(self, prefix: Prefix, drafts: Tensor, scores: Tensor, head: Tensor | None, *,
+                      generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Multi-round verification: `verify_rounds` times, re-noise the best `verify_keep` drafts so far to flow
+        time `renoise_time`, re-integrate them into M new drafts and score those (one verify pass per round).
+
+        drafts (B, M, H, A), scores/head (B, M) of the first verification -> the pool of every draft verified,
+        (B, M * (1 + R), H, A) in round order, with its scores (and head scores). The prefix cache and the
+        expert's context K/V are reused: no second prefill.
+        """
+        c = self.config
+        B, M, H, A = drafts.shape
+        steps = max(1, round(c.renoise_time * c.num_steps))
+        t_r = torch.full((B * M,), c.renoise_time, device=drafts.device)
+        pool, pool_scores, pool_head = drafts, scores, head
+        for _ in range(c.verify_rounds):
+            best = pool_scores.argsort(dim=1, descending=True, stable=True)[:, : c.verify_keep]  # (B, k)
+            kept = pool.gather(1, best[..., None, None].expand(-1, -1, H, A))  # (B, k, H, A)
+            parents = kept.repeat_interleave(-(-M // c.verify_keep), dim=1)[:, :M]  # (B, M, H, A)
+            noise = fm.sample_noise((B * M, H, A), device=drafts.device, dtype=drafts.dtype, generator=generator)
+            x_t = fm.interpolate(parents.reshape(B * M, H, A), noise, t_r)
+            new = fm.integrate_from(lambda x, t: self.expert(x, t, prefix.context), x_t, c.renoise_time, steps)
+            new_scores, new_head = self.score_drafts(prefix, new.reshape(B, M, H, A))
+            pool = torch.cat([pool, new.reshape(B, M, H, A)], dim=1)
+            pool_scores = torch.cat([pool_scores, new_scores], dim=1)
+            pool_head = None if new_head is None else torch.cat([pool_head, new_head], dim=1)
+        return pool, pool_scores, pool_head
+
     def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None) -> ADVLAOutput:
         B, M = drafts.shape[:2]
-        num_drafted = torch.full((B,), M, device=drafts.device)
         if self.config.selection == "draft_mean":  # no verification: the mean of the M drafts (a baseline)
-            return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=num_drafted)
-        scores = self.verify(prefix, drafts)  # (B, M)
+            return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=torch.full((B,), M, device=drafts.device))
+        scores, head = self.score_drafts(prefix, drafts)  # (B, M)
+        passes = int(self.config.verify_lm)
+        if self.config.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
+            drafts, scores, head = self.refine_rounds(prefix, drafts, scores, head, generator=generator)
+            passes *= 1 + self.config.verify_rounds
+            M = drafts.shape[1]
+        num_drafted = torch.full((B,), M, device=drafts.device)
         rule = "argmin" if self.config.selection == "verified_mean" else self.config.selection
         sel = select_drafts(scores, rule, k=self.config.selection_k, generator=generator, drafts=drafts)
         if self.config.selection == "verified_mean":  # the mean of the better half by perplexity
@@ -539,7 +626,7 @@ class ADVLAModel(nn.Module):
         else:
             actions = drafts[torch.arange(B, device=drafts.device), sel.index]  # (B, H, A)
         return ADVLAOutput(actions=actions, drafts=drafts, scores=scores, chosen=sel.index, margin=sel.margin,
-                           num_drafted=num_drafted)
+                           num_drafted=num_drafted, head_scores=head, verify_passes=passes)
 
     def _sample_adaptive(self, prefix: Prefix, M: int, *, noise=None, generator=None, **rtc_kwargs) -> ADVLAOutput:
         """Adaptive M: draft `adaptive_drafts` first; samples whose drafts agree execute their first draft.
@@ -714,6 +801,35 @@ class ADVLAPolicy(PreTrainedPolicy):
             _CHECKPOINT_DRAFTER.reset(drafter_token)
             _BUILDING_FROM_CHECKPOINT.reset(token)
 
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's loader, with one exception to `strict`: the learned verification head.
+
+        A checkpoint saved without a head loads into a policy with `verify_head=value` (the head starts fresh, said
+        in one log line: train it with `--policy.verify_head_only=true`), and a head in the checkpoint is dropped
+        when the policy runs with `verify_head=none`. Every other missing or unexpected key still raises.
+        """
+        from lerobot.policies.utils import log_model_loading_keys
+        from lerobot.utils.device_utils import resolve_safetensors_device
+        from safetensors.torch import load_model as load_model_as_safetensor
+
+        missing, unexpected = load_model_as_safetensor(model, model_file, strict=False,
+                                                       device=resolve_safetensors_device(map_location))
+        head = "model.verify_head."
+        other_missing = [k for k in missing if not k.startswith(head)]
+        other_unexpected = [k for k in unexpected if not k.startswith(head)]
+        if strict and (other_missing or other_unexpected):
+            raise RuntimeError(
+                f"Error(s) in loading state_dict for {type(model).__name__}: missing keys {other_missing[:8]}, "
+                f"unexpected keys {other_unexpected[:8]} (the checkpoint {model_file} does not match this policy's "
+                "architecture: check the sizes in its config.json against the --policy.* flags)."
+            )
+        if len(other_missing) < len(missing):
+            logger.warning("ADVLA: the checkpoint has no verification head; verify_head=%r starts from random weights "
+                           "(train it with --policy.verify_head_only=true).", model.config.verify_head)
+        log_model_loading_keys(other_missing, other_unexpected)
+        return model
+
     def init_rtc_processor(self) -> None:
         """(Re)build the RTC processor from `config.rtc_config` (None removes it).
 
@@ -729,6 +845,10 @@ class ADVLAPolicy(PreTrainedPolicy):
             self.model.rtc_processor = RTCProcessor(self.config.rtc_config)
 
     def _set_requires_grad(self) -> None:
+        if self.config.verify_head_only:  # add a head to a trained policy: everything else stays as it was
+            for name, p in self.named_parameters():
+                p.requires_grad_(name.startswith("model.verify_head."))
+            return
         if not self.config.train_vlm:
             for p in self.model.backbone.parameters():
                 p.requires_grad_(False)
@@ -786,6 +906,18 @@ class ADVLAPolicy(PreTrainedPolicy):
                 f"Expected `action` of shape (B, chunk_size={self.config.chunk_size}, action_dim={A}). Got "
                 f"{tuple(actions.shape)}. The dataset's action width must match the policy's action feature."
             )
+        peak = actions.detach().abs().amax(dim=(0, 1))  # (A,)
+        if bool((peak > 1e3).any()):
+            dims = (peak > 1e3).nonzero().flatten().tolist()
+            raise ValueError(
+                f"Normalized `action` reaches {peak.max().item():.3g} on dimension(s) {dims} (quantile-normalized "
+                "actions lie around [-1, 1]): the normalizer's q01..q99 range collapsed to a point there. LeRobot "
+                "averages per-episode quantiles, so a dimension constant within each episode (a gripper held open "
+                "in one task, closed in another) gets q01 == q99. ADVLA's own processors widen such ranges to "
+                "min/max, but `lerobot-train --policy.path=...` replaces the checkpoint's stats by the dataset's raw "
+                "ones. Train from scratch (--policy.type=advla) on this dataset, or fine-tune with a script that keeps "
+                "the checkpoint's processors (benchmarks/verify_extensions.py `head` shows one)."
+            )
 
     # ---- training -----------------------------------------------------------------------------------------
 
@@ -800,6 +932,9 @@ class ADVLAPolicy(PreTrainedPolicy):
         loss = out["loss_ar"] + self.config.fm_loss_weight * out["loss_fm"]
         if "loss_mdm" in out:  # drafter masked / both: L = L_AR + lambda L_FM + mu L_MDM
             loss = loss + self.config.mdm_loss_weight * out["loss_mdm"]
+        if "loss_head" in out:  # a learned verification head: + nu L_head (alone with verify_head_only)
+            head = self.config.verify_head_loss_weight * out["loss_head"]
+            loss = head if self.config.verify_head_only else loss + head
         if not torch.isfinite(loss):
             raise FloatingPointError(f"Non-finite ADVLA loss: L_AR={out['loss_ar'].item()}, L_FM={out['loss_fm'].item()}.")
         logs = {"loss": loss.item(), **{k: v.item() for k, v in out.items()}}
@@ -878,6 +1013,10 @@ class ADVLAPolicy(PreTrainedPolicy):
                 d["chosen_drafter"] = [sources[i] for i in out.chosen.tolist()]
         if out.fallback is not None:
             d.update(ar_fallback=out.fallback.tolist())
+        if out.head_scores is not None:
+            d["head_scores"] = out.head_scores.tolist()
+        if out.verify_passes:
+            d["verify_passes"] = out.verify_passes
         return d
 
     # ---- Hub and PEFT hooks (LeRobot's push_model_to_hub / wrap_with_peft call these) ----------------------
@@ -895,7 +1034,7 @@ class ADVLAPolicy(PreTrainedPolicy):
         Override with --peft.target_modules / --peft.full_training_modules."""
         return {
             "target_modules": r"model\.backbone\.vlm\.model\.text_model\.layers\.\d+\.self_attn\.(q|k|v|o)_proj",
-            "modules_to_save": ["model.expert"],
+            "modules_to_save": ["model.expert"] + (["model.verify_head"] if self.model.verify_head is not None else []),
         }
 
     def _validate_peft_config(self, peft_config) -> None:

@@ -131,3 +131,31 @@ def draft_spread(drafts: Tensor) -> Tensor:
     if M < 2:
         return drafts.new_zeros(drafts.shape[0])
     return pairwise_sq_distances(drafts).sum((1, 2)) / (M * (M - 1))
+
+
+def draft_errors(drafts: Tensor, target: Tensor, is_pad: Tensor | None = None) -> Tensor:
+    """Mean squared error of every draft to the demonstrated chunk over its valid steps.
+
+    drafts (B, M, H, A), target (B, H, A), is_pad (B, H) True = past the episode end -> (B, M) float32.
+    """
+    err = (drafts.float() - target.float()[:, None]).pow(2).mean(-1)  # (B, M, H)
+    if is_pad is None:
+        return err.mean(-1)
+    valid = (~is_pad.bool()).float()[:, None]  # (B, 1, H)
+    return (err * valid).sum(-1) / valid.sum(-1).clamp_min(1.0)
+
+
+def relative_error_loss(pred: Tensor, errors: Tensor, eps: float = 1e-4) -> Tensor:
+    """Train a value head on the drafts of one observation: its predictions (B, M) must reproduce how the
+    drafts' log errors (B, M) differ from each other.
+
+    Both are centred over the M drafts of a sample first: what selection needs is which draft is closer, and
+    the per-observation level (some frames are harder for every draft) would otherwise dominate the regression.
+    The result is a squared error in log units: a draft twice as far as its siblings' typical one should be
+    predicted log(2) ~ 0.69 above them. `eps` keeps the log finite for a perfect draft.
+    """
+    if pred.shape != errors.shape or pred.ndim != 2 or pred.shape[1] < 2:
+        raise ValueError(f"pred and errors must both be (B, M) with M >= 2. Got {tuple(pred.shape)}, {tuple(errors.shape)}.")
+    target = torch.log(errors.float() + eps)
+    centred = lambda x: x - x.mean(1, keepdim=True)  # noqa: E731
+    return (centred(pred.float()) - centred(target)).pow(2).mean()

@@ -157,3 +157,15 @@ def run_cli(args: list[str], *, cwd: Path, timeout: int = 600) -> subprocess.Com
             f"\n--- stderr ---\n{proc.stderr[-6000:]}"
         )
     return proc
+
+
+def randomize_expert(expert, std=0.2, seed=0):
+    """Give the adaLN-Zero gates, final_ada and out_proj (zero at init) random weights: a non-trivial velocity."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    zero_init = [blk.ada for blk in expert.blocks] + [expert.final_ada, expert.out_proj]
+    with torch.no_grad():
+        for layer in zero_init:
+            for p in (layer.weight, layer.bias):
+                p.copy_(torch.randn(p.shape, generator=g) * std)

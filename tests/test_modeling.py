@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from helpers import ACTION_DIM, CAMERAS, raw_batch, tiny_config
+from helpers import ACTION_DIM, CAMERAS, randomize_expert, raw_batch, tiny_config
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
@@ -274,16 +274,6 @@ def test_kth_selection_and_diffusion_mode(policy_and_batch):
     torch.testing.assert_close(diff.actions, model.draft(prefix, 1, noise=noise[:, :1])[:, 0])
 
 
-def _randomize_expert(expert, std=0.2, seed=0):
-    """Give the adaLN-Zero gates, final_ada and out_proj (zero at init) random weights: a non-trivial velocity."""
-    g = torch.Generator().manual_seed(seed)
-    zero_init = [blk.ada for blk in expert.blocks] + [expert.final_ada, expert.out_proj]
-    with torch.no_grad():
-        for layer in zero_init:
-            for p in (layer.weight, layer.bias):
-                p.copy_(torch.randn(p.shape, generator=g) * std)
-
-
 def _drafts_attend_each_other(block):
     """Mutation of an ExpertBlock: its self-attention runs over all M*H steps of a sample instead of each draft's H."""
     forward = block.forward
@@ -345,7 +335,7 @@ def test_drafts_of_one_sample_do_not_leak_into_each_other(monkeypatch):
 
     assert torch.equal(model.draft(prefix, 4, noise=noise), noise)  # zero-init: the drafts are the noise...
     assert all(d == 0 for d in leak_sizes().values())  # ...so neither leak can show
-    _randomize_expert(model.expert)
+    randomize_expert(model.expert)
     drafts = model.draft(prefix, 4, noise=noise)
     assert float((drafts - noise).abs().mean()) > 0.3, "the randomized expert must move the drafts"
     atol = 1e-5
