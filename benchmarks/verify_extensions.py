@@ -157,7 +157,7 @@ def measure_extensions(step: int, out: Path, args) -> dict[str, np.ndarray]:
     policy, pre = load_policy(head_dir(out, step), "cpu")
     model, cfg = policy.model, policy.config
     cfg.verify_rounds, cfg.verify_keep, cfg.renoise_time = args.rounds, args.keep, args.renoise_time
-    batches = vs.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
+    batches = vs.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)[: args.max_batches]
     rec: dict[str, list] = {"head": [], "lm": []}
     for name in ROUND_VARIANTS:
         rec[f"{name}/errors"], rec[f"{name}/scores"] = [], []
@@ -201,12 +201,18 @@ def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], wei
     N, M = errors.shape
     rows_idx = np.arange(N)
     random, oracle, episodes = errors.mean(1), errors.min(1), a["episode"]
-    paper = vs.rule_scores(a)["mean (paper)"]
-    scores = {"mean (paper)": paper, "head only": m["head"]}
+    sweep_rules = vs.rule_scores(a)
+    paper = sweep_rules["mean (paper)"]
+    scores = {"mean (paper)": paper, "consensus (no VLM)": sweep_rules["consensus (no VLM)"], "head only": m["head"]}
     for w in weights:
         scores[f"mean + {w:g} * head"] = paper + w * m["head"]
-    rules = {name: _rule_row(errors[rows_idx, s.argmax(1)], random, oracle, episodes, s, errors)
-             for name, s in scores.items()}
+    chosen = {name: errors[rows_idx, s.argmax(1)] for name, s in scores.items()}
+    rules = {name: _rule_row(chosen[name], random, oracle, episodes, s, errors) for name, s in scores.items()}
+    for name, row in rules.items():  # paired against the paper's rule and against consensus, same frames
+        for ref in ("mean (paper)", "consensus (no VLM)"):
+            if name != ref:
+                d = chosen[name] - chosen[ref]
+                row[f"minus {ref}"] = {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, episodes)}
     rules["draft_mean (no VLM; not a draft)"] = _rule_row(
         vs.chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]), random, oracle, episodes, None, errors)
     rounds = {}
@@ -214,12 +220,15 @@ def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], wei
         pe, ps = m[f"{name}/errors"], m[f"{name}/scores"]
         R = pe.shape[1] // M - 1
         rounds[name] = []
+        first = pe[rows_idx, ps[:, :M].argmax(1)]  # round 0: the one-shot rule on the stored drafts
         for r in range(R + 1):
             k = (r + 1) * M
             chosen = pe[rows_idx, ps[:, :k].argmax(1)]
             row = _rule_row(chosen, random, oracle, episodes, None, errors)
             row.update(round=r, drafts_verified=k, pool_oracle=float(pe[:, :k].min(1).mean()),
-                       new_drafts_mse=float(pe[:, r * M : k].mean()))
+                       new_drafts_mse=float(pe[:, r * M : k].mean()),
+                       minus_round0={"mean": float((chosen - first).mean()),
+                                     "ci95_episodes": vs.cluster_ci(chosen - first, episodes)})
             rounds[name].append(row)
     return {"frames": N, "episodes": int(np.unique(episodes).size), "num_drafts": M,
             "mse": {"expected_random (= diffusion, one draft)": float(random.mean()), "oracle": float(oracle.mean())},
@@ -235,8 +244,11 @@ def stage_heldout(out: Path, args) -> dict:
             t0 = time.perf_counter()
             np.savez_compressed(path, **measure_extensions(step, out, args))
             print(f"heldout {step}: {time.perf_counter() - t0:.0f} s", flush=True)
-        a = dict(np.load(out / "heldout" / f"{step:06d}.npz"))
-        results[step] = summarize_extensions(a, dict(np.load(path)), args.weights)
+        m = dict(np.load(path))
+        n = m["head"].shape[0]  # all frames, or the first --max-batches' worth (a smoke run)
+        a = {k: v[:n] if v.ndim and v.shape[0] >= n and k != "task_names" else v
+             for k, v in np.load(out / "heldout" / f"{step:06d}.npz").items()}
+        results[step] = summarize_extensions(a, m, args.weights)
     return results
 
 
@@ -320,17 +332,22 @@ def render_markdown(result: dict) -> str:
                   f"random (= diffusion) {res['mse']['expected_random (= diffusion, one draft)']:.4f}, oracle "
                   f"{res['mse']['oracle']:.4f}", "",
                   "| rule (same drafts) | MSE | chosen - random | 95% CI (episodes) | share of oracle gap | "
-                  "rank corr. with error |", "|---|---|---|---|---|---|"]
+                  "rank corr. with error | minus paper [95% CI] | minus consensus [95% CI] |",
+                  "|---|---|---|---|---|---|---|---|"]
         for name, r in res["rules"].items():
+            paired = [f"{r[k]['mean']:+.4f} {_ci(r[k]['ci95_episodes'])}" if k in r else "-"
+                      for k in ("minus mean (paper)", "minus consensus (no VLM)")]
             lines.append(f"| {name} | {r['mse']:.4f} | {r['minus_random']:+.4f} | {_ci(r['ci95_episodes'])} | "
-                         f"{r['share_of_oracle_gap']:+.2f} | {_f(r['rank_corr_with_error'], 3)} |")
+                         f"{r['share_of_oracle_gap']:+.2f} | {_f(r['rank_corr_with_error'], 3)} | {paired[0]} | "
+                         f"{paired[1]} |")
         lines += ["", "| multi-round variant | round | drafts verified | MSE | chosen - random | 95% CI | "
-                  "new drafts' mean MSE | pool oracle |", "|---|---|---|---|---|---|---|---|"]
+                  "minus round 0 [95% CI] | new drafts' mean MSE | pool oracle |", "|---|---|---|---|---|---|---|---|---|"]
         for name, rows in res["rounds"].items():
             for r in rows:
+                d0 = r["minus_round0"]
                 lines.append(f"| {name} | {r['round']} | {r['drafts_verified']} | {r['mse']:.4f} | "
-                             f"{r['minus_random']:+.4f} | {_ci(r['ci95_episodes'])} | {r['new_drafts_mse']:.4f} | "
-                             f"{r['pool_oracle']:.4f} |")
+                             f"{r['minus_random']:+.4f} | {_ci(r['ci95_episodes'])} | {d0['mean']:+.4f} "
+                             f"{_ci(d0['ci95_episodes'])} | {r['new_drafts_mse']:.4f} | {r['pool_oracle']:.4f} |")
         lines.append("")
     for step, sim in sorted(result.get("sim", {}).items(), key=lambda kv: int(kv[0])):
         lines += [f"## Simulation, budget {step} (MetaWorld, the same (task, seed) episodes for every variant, "
@@ -360,7 +377,8 @@ def readme_summary(result: dict) -> str:
             f"checkpoint ({res['frames']} held-out frames, the same 8 drafts under every rule; "
             f"[full report](benchmarks/results/verify_extensions.md), machine: {common.machine_line(result['machine'])}):",
             "", "| rule | chosen - random MSE [95% CI] | rank corr. with error |", "|---|---|---|"]
-    for name in ("mean (paper)", "head only", "mean + 1 * head", "draft_mean (no VLM; not a draft)"):
+    for name in ("mean (paper)", "consensus (no VLM)", "head only", "mean + 1 * head",
+                 "draft_mean (no VLM; not a draft)"):
         if name in rules:
             r = rules[name]
             rows.append(f"| {name} | {r['minus_random']:+.4f} {_ci(r['ci95_episodes'])} | "
@@ -422,7 +440,8 @@ def parse_args(argv=None):
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--num-drafts", type=int, default=8)
-    p.add_argument("--max-frames", type=int, default=256)
+    p.add_argument("--max-frames", type=int, default=256, help="must be the sweep's (its stored drafts are reused)")
+    p.add_argument("--max-batches", type=int, default=None, help="only the first held-out batches (smoke runs)")
     p.add_argument("--weights", type=lambda s: [float(x) for x in s.split(",")], default=[0.3, 1.0, 3.0],
                    help="verify_head_weight values of the 'perplexity + w * head' rules")
     p.add_argument("--rounds", type=int, default=2, help="multi-round verification: rounds measured 1..R")

@@ -4,13 +4,15 @@ demonstrations without new labels (ADVLA paper, "learned verification heads"; is
     f_c (B, P, D_vlm) --ctx_proj--> (B, P, D)  -> per-block cross-attention K/V (once per prefill)
     [draft, draft - mean of its sample's M drafts] (B, M, H, 2A) --in_proj + step embedding--> (B*M, H, D)
         for each block: self-attention over the H steps, cross-attention to f_c, MLP (the expert's blocks)
-    --mean over H, final MLP--> predicted log error of each draft (B, M); the head's score = -prediction
+    --mean over H, final MLP--> + c * log(mean squared distance to its siblings) = predicted log error (B, M)
+    the head's score = -prediction
 
 It is the flow expert's architecture (`expert.ExpertBlock`) at a fixed "time" (a learned embedding instead of
 t), so it reads the same prefix states the drafts were conditioned on, but it has its own weights. Each draft is
 seen with its offset from its siblings' mean: where the drafts disagree, how far a draft sits from the others is
-the strongest sign of its error that needs no demonstration (verifier.consensus_scores), and the head learns how
-much to trust it for this observation. It is trained
+the strongest sign of its error that needs no demonstration (verifier.consensus_scores). So the prediction is
+that consensus prior, c * log distance (c learned, 1 at init: an untrained head ranks like `consensus_scores`),
+plus what the network reads from the observation and the draft. It is trained
 on the expert's own drafts (detached) to predict how far each one is from the demonstrated chunk
 (`verifier.relative_error_loss`). Training never changes the VLM or the expert through it (its inputs are
 detached), so the other losses are the same with or without a head.
@@ -22,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from .expert import ExpertBlock, ExpertContext
+from .verifier import consensus_scores
 
 
 class DraftValueHead(nn.Module):
@@ -37,6 +40,9 @@ class DraftValueHead(nn.Module):
         self.blocks = nn.ModuleList(ExpertBlock(hidden_size, num_heads, 4.0) for _ in range(num_layers))
         self.out = nn.Sequential(nn.LayerNorm(hidden_size), nn.Linear(hidden_size, hidden_size), nn.GELU(),
                                  nn.Linear(hidden_size, 1))
+        self.consensus_weight = nn.Parameter(torch.ones(()))  # c: the weight of the consensus prior
+        nn.init.zeros_(self.out[-1].weight)  # at init the prediction is the consensus prior alone
+        nn.init.zeros_(self.out[-1].bias)
 
     def encode_context(self, f_c: Tensor, pad_mask: Tensor) -> ExpertContext:
         """f_c (B, P, Dc) (detached here), pad_mask (B, P) True = valid -> every block's cross-attention K/V."""
@@ -57,4 +63,6 @@ class DraftValueHead(nn.Module):
         cond = self.cond.expand(B * M, -1)  # (B*M, D)
         for block, k, v in zip(self.blocks, ctx.keys, ctx.values, strict=True):
             x = block(x, cond, k, v, ctx.attn_mask, M)  # (B*M, H, D)
-        return self.out(x.mean(1)).reshape(B, M).float()
+        apart = -consensus_scores(drafts.float())  # (B, M) mean squared distance to the other drafts
+        prior = self.consensus_weight * torch.log(apart + 1e-6)
+        return (self.out(x.mean(1)).reshape(B, M) + prior).float()

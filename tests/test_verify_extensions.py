@@ -172,6 +172,24 @@ def test_head_only_ranks_by_the_head_and_runs_no_verify_pass(monkeypatch):
     assert torch.equal(out.chosen, out.head_scores.argmax(1))
 
 
+@torch.no_grad()
+def test_an_untrained_head_ranks_like_consensus_and_depends_on_the_observation_once_trained():
+    from lerobot_policy_advla.verifier import consensus_scores
+
+    policy, batch = _policy(verify_head="value")
+    model = policy.model
+    prefix = model.prefill(*_inputs(policy, batch))
+    drafts = model.draft(prefix, 4, noise=torch.randn(2, 4, 8, ACTION_DIM, generator=torch.Generator().manual_seed(3)))
+    head = -model.verify_head(drafts, prefix.head_context)
+    assert torch.equal(head.argsort(1), consensus_scores(drafts).argsort(1))  # the prior alone at init
+    torch.nn.init.normal_(model.verify_head.out[-1].weight, std=1.0)  # as if trained: the network's part counts
+    other = model.prefill(*_inputs(policy, {**batch, OBS_LANGUAGE_TOKENS: batch[OBS_LANGUAGE_TOKENS].flip(0),
+                                            OBS_LANGUAGE_ATTENTION_MASK: batch[OBS_LANGUAGE_ATTENTION_MASK].flip(0)}))
+    a = model.verify_head(drafts, prefix.head_context)
+    b = model.verify_head(drafts, other.head_context)  # the same drafts under the other sample's prompt
+    assert (a - b).abs().max() > 1e-3
+
+
 def test_draft_errors_and_relative_error_loss():
     target = torch.zeros(1, 4, 2)
     drafts = torch.stack([torch.ones(4, 2), 2 * torch.ones(4, 2), 3 * torch.ones(4, 2)])[None]  # (1, 3, 4, 2)
@@ -285,3 +303,14 @@ def test_lerobot_train_adds_and_trains_a_head_on_a_checkpoint(tmp_path, tiny_che
     source = load_file(src / "model.safetensors")
     assert set(saved) - set(source) and all(k.startswith("model.verify_head.") for k in set(saved) - set(source))
     assert all(torch.equal(saved[k], v) for k, v in source.items())
+
+
+def test_hub_card_lists_the_head_and_its_loss():
+    from lerobot_policy_advla.hub import generate_model_card
+
+    text = str(generate_model_card(tiny_config(verify_head="value", verify_head_loss_weight=0.5, verify_rounds=2),
+                                   "someone/data", tags=[]))
+    assert "| `verify_head` | `value` |" in text and "| `verify_rounds` | `2` |" in text
+    assert "+ 0.5 * L_head" in text
+    plain = str(generate_model_card(tiny_config(), "someone/data", tags=[]))
+    assert "L_head" not in plain and "| `verify_head` | `none` |" in plain
