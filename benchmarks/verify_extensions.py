@@ -274,7 +274,8 @@ def stage_sim(out: Path, args) -> dict:
         path = out / "verify_head" / f"{step:06d}_sim.json"
         if not path.exists():
             t0 = time.perf_counter()
-            res = vs.evaluate_variants(head_dir(out, step), variants(args.rounds), args)
+            chosen = {k: v for k, v in variants(args.rounds).items() if not args.sim_variants or k in args.sim_variants}
+            res = vs.evaluate_variants(head_dir(out, step), chosen, args)
             res["paired_differences"] = vs._all_paired(res)
             common.write_json(path, res)
             print(f"sim {step}: {time.perf_counter() - t0:.0f} s " + ", ".join(
@@ -354,10 +355,10 @@ def render_markdown(result: dict) -> str:
                   f"<= {result['sim_max_steps']} steps)", "", "| variant | success | 95% CI |", "|---|---|---|"]
         for name, r in sim["modes"].items():
             lines.append(f"| {name} | {r['successes']}/{r['episodes']} | [{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] |")
-        lines += ["", "| paired difference | mean | 95% CI |", "|---|---|---|"]
+        lines += ["", "| paired difference | points | 95% CI |", "|---|---|---|"]
         for name, d in sim["paired_differences"].items():
             if name.endswith("- diffusion"):
-                lines.append(f"| {name} | {d['mean']:+.3f} | [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}] |")
+                lines.append(f"| {name} | {d['points']:+.0f} | [{d['ci95_points'][0]:+.0f}, {d['ci95_points'][1]:+.0f}] |")
         lines.append("")
     lat = result.get("latency")
     if lat:
@@ -449,6 +450,7 @@ def parse_args(argv=None):
     p.add_argument("--renoise-time", type=float, default=0.5)
     p.add_argument("--sim-budgets", type=lambda s: [int(x) for x in s.split(",")], default=[3000])
     p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across variants)")
+    p.add_argument("--sim-variants", nargs="*", default=None, help="names from variants() (default: all)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
     p.add_argument("--latency-frames", type=int, default=32)
