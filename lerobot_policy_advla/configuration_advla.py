@@ -6,6 +6,7 @@ removing a field breaks loading of existing checkpoints. Add fields, never renam
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -16,7 +17,9 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, random-init SmolVLM-architecture model
 
 InferenceMode = Literal["adv", "diffusion", "ar"]
-Selection = Literal["argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean"]
+Selection = Literal[
+    "argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean", "fused"
+]
 VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
@@ -88,7 +91,9 @@ class ADVLAConfig(PreTrainedConfig):
             ``first`` (the first draft, i.e. diffusion-only with verification logged), ``verified_consensus``
             (the most central draft among the better half by perplexity; see verifier.select_drafts),
             ``verified_mean`` (the mean of the better half by perplexity: not one of the drafts), ``draft_mean``
-            (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise).
+            (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise),
+            ``fused`` (drafter masked/both: the highest verifier score + `fusion_weight` * the drafter's own
+            confidence; see `fusion_weight`).
         selection_k: K for ``kth`` (1 = argmin).
         verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
             paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the
@@ -122,6 +127,12 @@ class ADVLAConfig(PreTrainedConfig):
         mdm_remask: None: committed tokens are final. A probability in (0, 1): committed tokens whose
             probability falls below it compete again for commitment (secondary re-masking).
         mdm_temperature: Sampling temperature of the masked drafts (Gumbel-max); 0 = greedy (all M identical).
+        fusion_weight: w of ``selection='fused'`` (confidence-weighted fusion, HybridVLA-style; ours): the draft
+            with the highest mean log-probability of its action text + w * its drafter's confidence runs. A
+            masked draft's confidence is the mean log-probability of its committed bin tokens (the round that
+            committed each), in nats/token like the verifier's score; flow drafts have none: with
+            ``drafter=both`` they get the mean confidence of the sample's masked drafts (neutral), and
+            ``drafter=flow`` refuses ``fused``. 0 = plain argmin (>= 0).
     """
 
     # Input / output structure
@@ -209,6 +220,7 @@ class ADVLAConfig(PreTrainedConfig):
     mdm_loss_weight: float = 1.0
     mdm_remask: float | None = None
     mdm_temperature: float = 1.0
+    fusion_weight: float = 1.0
 
     # Hub: off by default so `lerobot-train` does not demand a repo_id (LeRobot's default is True).
     push_to_hub: bool = False
@@ -273,6 +285,14 @@ class ADVLAConfig(PreTrainedConfig):
         if self.mdm_remask is not None and not 0 < self.mdm_remask < 1:
             raise ValueError(
                 f"`mdm_remask` must be None (off) or a probability threshold in (0, 1). Got {self.mdm_remask!r}."
+            )
+        if not (self.fusion_weight >= 0 and math.isfinite(self.fusion_weight)):
+            raise ValueError(f"`fusion_weight` must be a finite number >= 0. Got {self.fusion_weight!r}.")
+        if self.selection == "fused" and self.drafter == "flow":
+            raise ValueError(
+                "`selection='fused'` combines the verifier with the drafter's own confidence, and flow drafts have "
+                "none (the expert gives no likelihood of its draft). Got drafter='flow'; use --policy.drafter=both "
+                "or masked (a checkpoint trained with them), or another --policy.selection."
             )
 
     @property

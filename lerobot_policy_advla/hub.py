@@ -93,7 +93,7 @@ def draft_verify_settings(config: ADVLAConfig) -> dict[str, Any]:
 
 
 # The masked-diffusion drafter's inference-time knobs, shown in the card when the checkpoint has that drafter.
-MASKED_DRAFTER_FIELDS = ("mdm_steps", "mdm_num_bins", "mdm_temperature", "mdm_remask")
+MASKED_DRAFTER_FIELDS = ("mdm_steps", "mdm_num_bins", "mdm_temperature", "mdm_remask", "fusion_weight")
 
 
 def drafter_settings(config: ADVLAConfig) -> dict[str, Any]:

@@ -40,7 +40,8 @@ from torch import Tensor
 
 __all__ = [
     "to_bins", "from_bins", "bin_width", "commit_schedule", "committed_counts", "sample_train_mask",
-    "masked_cross_entropy", "denoise_round", "joint_allowed", "cached_block_allowed", "to_attention_mask",
+    "masked_cross_entropy", "denoise_round", "commit_logprobs", "joint_allowed", "cached_block_allowed",
+    "to_attention_mask",
 ]
 
 
@@ -160,6 +161,24 @@ def denoise_round(
     new_tokens = torch.where(keep, tokens, candidate)
     new_tokens = torch.where(new_committed, new_tokens, torch.full_like(tokens, mask_id))
     return new_tokens, new_committed
+
+
+def commit_logprobs(logits: Tensor, tokens: Tensor, committed: Tensor, new_tokens: Tensor, new_committed: Tensor,
+                    logprobs: Tensor) -> Tensor:
+    """The drafter's own confidence, kept per position: log p(token | x_t, c) under the round that committed it.
+
+    Call after each `denoise_round` with that round's `logits` (N', L, K), the block before (`tokens`,
+    `committed`) and after it (`new_tokens`, `new_committed`), and the running `logprobs` (N', L) (zeros at
+    the start). A position committed this round (or re-committed to another token after re-masking) takes this
+    round's log-probability of its token; a token kept from an earlier round keeps its earlier value; masked
+    positions are 0. After the last round, the mean over the block is a draft's confidence in nats/token (the
+    unit of the verifier's mean score; `selection='fused'`).
+    """
+    fresh = new_committed & ~(committed & (new_tokens == tokens))  # (N', L)
+    ids = new_tokens.clamp_max(logits.shape[-1] - 1)[..., None]  # [MASK] rows are not fresh: any id will do
+    step = torch.log_softmax(logits.float(), dim=-1).gather(-1, ids).squeeze(-1)  # (N', L)
+    kept = torch.where(new_committed, logprobs, torch.zeros_like(logprobs))
+    return torch.where(fresh, step, kept)
 
 
 # ---- attention masks ----------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from .expert import ActionExpert, ExpertContext
 from .image_ops import resize_with_pad
 from .masked_head import MaskedActionHead
 from .textual_fast import make_codec
-from .verifier import draft_spread, select_drafts, sequence_scores, token_logprobs
+from .verifier import draft_spread, fused_scores, select_drafts, sequence_scores, token_logprobs
 
 logger = logging.getLogger(__name__)
 
@@ -123,6 +123,7 @@ class ADVLAOutput:
     num_drafted: Tensor | None = None  # (B,) drafts made per sample (adv; < num_drafts where adaptive M stopped)
     agreed: Tensor | None = None  # (B,) adaptive M: the first drafts agreed, the first one was executed unverified
     fallback: Tensor | None = None  # (B,) ar mode: True = invalid text, `actions` is a flow draft instead
+    confidence: Tensor | None = None  # (B, M) each draft's own drafter confidence (masked: nats/token; flow: NaN)
 
 
 class ADVLAModel(nn.Module):
@@ -377,40 +378,90 @@ class ADVLAModel(nn.Module):
 
     @torch.no_grad()
     def draft_masked(self, prefix: Prefix, num_drafts: int, *, generator: torch.Generator | None = None) -> Tensor:
-        """M masked-diffusion drafts per sample, one batch of B*M blocks per round: (B, M, H, A) bin centres.
+        """M masked-diffusion drafts per sample: (B, M, H, A) bin centres (`masked_drafts` without confidence)."""
+        return self.masked_drafts(prefix, num_drafts, generator=generator)[0]
+
+    @torch.no_grad()
+    def masked_drafts(self, prefix: Prefix, num_drafts: int, *, generator: torch.Generator | None = None,
+                      fixed: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """M masked-diffusion drafts per sample, one batch of B*M blocks per round, and their own confidence.
 
         Start fully masked; each of the T = `mdm_steps` rounds predicts every position in parallel and commits
         the most confident ones (`md.committed_counts`); all are committed after round T. Deterministic given
         `generator` (the Gumbel noise that makes the M drafts differ comes from it).
+        `fixed` (B, d, A), normalized actions: the first d steps are committed to their bins before round 1 and
+        never change (RTC's frozen prefix, `rtc_fixed_steps`); the schedule then runs over the other positions,
+        which attend to the fixed ones (the block is bidirectional).
+        Returns drafts (B, M, H, A) and confidence (B, M): the mean log-probability of the drafted (not fixed)
+        tokens under the round that committed each (`md.commit_logprobs`), nats/token.
         """
         head, c = self._require_mdm(), self.config
         B, N = prefix.pad_mask.shape[0], self.horizon * self.action_dim
         cache = expand_cache(prefix.cache, num_drafts)  # the prefix cache itself is never touched
         tokens = torch.full((B * num_drafts, N), head.mask_id, dtype=torch.long, device=prefix.pad_mask.device)
+        n_fixed = 0
+        if fixed is not None:  # time-major layout: the first d steps are the first d * A positions
+            fixed_ids = md.to_bins(fixed.to(tokens.device), head.num_bins).repeat_interleave(num_drafts, 0)
+            n_fixed = fixed_ids.shape[1]
+            tokens[:, :n_fixed] = fixed_ids
         committed = torch.zeros_like(tokens, dtype=torch.bool)
-        for n_commit in md.committed_counts(N, c.mdm_steps):
-            logits = self.masked_block_logits(prefix, tokens, cache, num_drafts)  # (B*M, N, K)
-            tokens, committed = md.denoise_round(
-                logits, tokens, committed, n_commit, mask_id=head.mask_id, temperature=c.mdm_temperature,
-                remask_threshold=c.mdm_remask, generator=generator,
+        logprobs = torch.zeros(tokens.shape, device=tokens.device)
+        for n_commit in (md.committed_counts(N - n_fixed, c.mdm_steps) if n_fixed < N else []):
+            logits = self.masked_block_logits(prefix, tokens, cache, num_drafts)[:, n_fixed:]  # (B*M, N', K)
+            free, free_committed = md.denoise_round(
+                logits, tokens[:, n_fixed:], committed[:, n_fixed:], n_commit, mask_id=head.mask_id,
+                temperature=c.mdm_temperature, remask_threshold=c.mdm_remask, generator=generator,
             )
+            logprobs[:, n_fixed:] = md.commit_logprobs(logits, tokens[:, n_fixed:], committed[:, n_fixed:], free,
+                                                       free_committed, logprobs[:, n_fixed:])
+            tokens[:, n_fixed:], committed[:, n_fixed:] = free, free_committed
         actions = md.from_bins(tokens, head.num_bins, self.horizon, self.action_dim)  # (B*M, H, A)
-        return actions.reshape(B, num_drafts, self.horizon, self.action_dim)
+        confidence = logprobs[:, n_fixed:].mean(1) if n_fixed < N else torch.zeros(B * num_drafts, device=tokens.device)
+        return (actions.reshape(B, num_drafts, self.horizon, self.action_dim), confidence.reshape(B, num_drafts))
+
+    def rtc_fixed_steps(self, batch_size: int, inference_delay: int | None = None,
+                        prev_chunk_left_over: Tensor | None = None, execution_horizon: int | None = None) -> Tensor | None:
+        """RTC for masked drafts: the leftover's first d = min(inference_delay, execution horizon, H) steps, (B, d, A).
+
+        Those steps run while the chunk is computed (RTC's weight-1 region), so masked drafts take them as they are
+        (`masked_drafts(fixed=...)`: inpainting); the softly weighted steps after them are not guided. None when
+        RTC is off, there is no leftover or the delay is 0.
+        """
+        if not (self.rtc_enabled() and prev_chunk_left_over is not None and inference_delay):
+            return None
+        horizon = execution_horizon or self.config.rtc_config.execution_horizon
+        prev = self.rtc_prefix(prev_chunk_left_over, batch_size, 1, prev_chunk_left_over)  # (B, T', A)
+        d = min(int(inference_delay), horizon, prev.shape[1])
+        return prev[:, :d] if d > 0 else None
 
     def draft_with(self, drafter: str, prefix: Prefix, num_drafts: int, *, noise: Tensor | None = None,
                    generator: torch.Generator | None = None, **rtc_kwargs) -> Tensor:
-        """Drafts of `drafter` (flow | masked | both), (B, M, H, A). ``both``: the first `draft_split(M)[0]`
-        drafts are flow (from noise[:, :M_flow] when given), the rest masked; RTC guides the flow drafts only."""
-        if drafter == "flow":
-            return self.draft(prefix, num_drafts, noise=noise, generator=generator, **rtc_kwargs)
-        if drafter == "masked":
-            return self.draft_masked(prefix, num_drafts, generator=generator)
-        n_flow, n_masked = draft_split(num_drafts)
-        flow = self.draft(prefix, n_flow, noise=None if noise is None else noise[:, :n_flow], generator=generator,
-                          **rtc_kwargs)
-        if n_masked == 0:
-            return flow
-        return torch.cat([flow, self.draft_masked(prefix, n_masked, generator=generator).to(flow.dtype)], dim=1)
+        """Drafts of `drafter` (flow | masked | both), (B, M, H, A) (`draft_with_confidence` without confidence)."""
+        return self.draft_with_confidence(drafter, prefix, num_drafts, noise=noise, generator=generator,
+                                          **rtc_kwargs)[0]
+
+    def draft_with_confidence(self, drafter: str, prefix: Prefix, num_drafts: int, *, noise: Tensor | None = None,
+                              generator: torch.Generator | None = None, **rtc_kwargs) -> tuple[Tensor, Tensor]:
+        """Drafts of `drafter` (flow | masked | both), (B, M, H, A), and each draft's own confidence (B, M).
+
+        ``both``: the first `draft_split(M)[0]` drafts are flow (from noise[:, :M_flow] when given), the rest
+        masked. RTC guides the flow drafts (`draft`) and fixes the masked drafts' first steps (`rtc_fixed_steps`).
+        Confidence: `masked_drafts`' for masked drafts, NaN for flow drafts (the expert gives none).
+        """
+        B = prefix.pad_mask.shape[0]
+        n_flow, n_masked = (num_drafts, 0) if drafter == "flow" else (0, num_drafts) if drafter == "masked" \
+            else draft_split(num_drafts)
+        parts, conf = [], []
+        if n_flow:
+            parts.append(self.draft(prefix, n_flow, noise=None if noise is None else noise[:, :n_flow],
+                                    generator=generator, **rtc_kwargs))
+            conf.append(torch.full((B, n_flow), float("nan"), device=prefix.pad_mask.device))
+        if n_masked:
+            drafts, confidence = self.masked_drafts(prefix, n_masked, generator=generator,
+                                                    fixed=self.rtc_fixed_steps(B, **rtc_kwargs))
+            parts.append(drafts if not parts else drafts.to(parts[0].dtype))
+            conf.append(confidence)
+        return torch.cat(parts, dim=1), torch.cat(conf, dim=1)
 
     # ---- inference ----------------------------------------------------------------------------------------
 
@@ -519,20 +570,30 @@ class ADVLAModel(nn.Module):
         if mode == "adv" and c.adaptive_drafts and c.adaptive_drafts < M:
             return self._sample_adaptive(prefix, M, noise=noise, generator=generator, **rtc_kwargs)
         # 2. draft M chunks in one batch
-        drafts = self.draft_with(c.drafter, prefix, M, noise=noise, generator=generator, **rtc_kwargs)  # (B, M, H, A)
+        drafts, confidence = self.draft_with_confidence(c.drafter, prefix, M, noise=noise, generator=generator,
+                                                        **rtc_kwargs)  # (B, M, H, A), (B, M)
         if mode == "diffusion":
-            return ADVLAOutput(actions=drafts[:, 0], drafts=drafts)
+            return ADVLAOutput(actions=drafts[:, 0], drafts=drafts, confidence=confidence)
         # 3-5. render, verify all drafts in one pass over the cached prefix, select the continuous chunk
-        return self._verify_and_select(prefix, drafts, generator)
+        out = self._verify_and_select(prefix, drafts, generator, confidence=confidence)
+        out.confidence = confidence
+        return out
 
-    def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None) -> ADVLAOutput:
+    def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None,
+                           confidence: Tensor | None = None) -> ADVLAOutput:
         B, M = drafts.shape[:2]
         num_drafted = torch.full((B,), M, device=drafts.device)
         if self.config.selection == "draft_mean":  # no verification: the mean of the M drafts (a baseline)
             return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=num_drafted)
         scores = self.verify(prefix, drafts)  # (B, M)
-        rule = "argmin" if self.config.selection == "verified_mean" else self.config.selection
-        sel = select_drafts(scores, rule, k=self.config.selection_k, generator=generator, drafts=drafts)
+        rule = "argmin" if self.config.selection in ("verified_mean", "fused") else self.config.selection
+        if self.config.selection == "fused":  # verifier + fusion_weight * the drafter's own confidence
+            if confidence is None:
+                raise ValueError("selection='fused' needs the drafts' confidence (draft_with_confidence).")
+            ranked = fused_scores(scores, confidence, self.config.fusion_weight)
+        else:
+            ranked = scores
+        sel = select_drafts(ranked, rule, k=self.config.selection_k, generator=generator, drafts=drafts)
         if self.config.selection == "verified_mean":  # the mean of the better half by perplexity
             keep = sel.rank_order[:, : (M + 1) // 2]  # (B, ceil(M/2))
             actions = drafts.gather(1, keep[..., None, None].expand(-1, -1, *drafts.shape[2:])).mean(1)
@@ -818,16 +879,27 @@ class ADVLAPolicy(PreTrainedPolicy):
         self.last_diagnostics = self._diagnostics(out)
         if out.fallback is not None:
             self._count_ar_fallbacks(out.fallback)
-        # ar mode decodes text and ignores the leftover (out.drafts is None there)
-        guided = (self.model.rtc_enabled() and rtc.get("prev_chunk_left_over") is not None and out.drafts is not None
-                  and self.config.drafter != "masked")  # masked drafts are not guided (flow ones are, in `both`)
+        # ar mode decodes text and ignores the leftover (out.drafts is None there); flow drafts are guided over the
+        # execution horizon, masked drafts only where steps are fixed (inference_delay > 0: `rtc_fixed_steps`)
+        sources = draft_sources(self.config.drafter, out.drafts.shape[1]) if out.drafts is not None else []
+        has_leftover = self.model.rtc_enabled() and rtc.get("prev_chunk_left_over") is not None
+        n_flow = sources.count("flow") if has_leftover else 0
+        n_fixed = 0
+        if has_leftover and "masked" in sources:
+            fixed = self.model.rtc_fixed_steps(ids.shape[0], **rtc)
+            n_fixed = 0 if fixed is None else fixed.shape[1]
+        guided = bool(n_flow or n_fixed)
         self.last_diagnostics["rtc_guided"] = guided
+        if "masked" in sources and has_leftover:
+            self.last_diagnostics["rtc_fixed_steps"] = n_fixed
         if guided and not self._rtc_announced:  # once per processor: a log line that says RTC really is on
             self._rtc_announced = True
+            masked = (f"; {sources.count('masked')} masked draft(s) with their first {n_fixed} step(s) fixed to it"
+                      if "masked" in sources else "")
             logger.info(
-                "ADVLA RTC guidance active: %d draft(s) guided towards the previous chunk's leftover "
+                "ADVLA RTC guidance active: %d draft(s) guided towards the previous chunk's leftover%s "
                 "(inference_delay=%s, execution_horizon=%s), then verified.",
-                out.drafts.shape[1], rtc.get("inference_delay"), self.config.rtc_config.execution_horizon,
+                n_flow, masked, rtc.get("inference_delay"), self.config.rtc_config.execution_horizon,
             )
         return out.actions
 
@@ -876,6 +948,8 @@ class ADVLAPolicy(PreTrainedPolicy):
             d["drafter"] = self.config.drafter
             if out.chosen is not None:  # which drafter made the executed draft, per sample
                 d["chosen_drafter"] = [sources[i] for i in out.chosen.tolist()]
+            if out.confidence is not None:  # the drafter's own confidence per draft (NaN: a flow draft)
+                d["drafter_confidence"] = out.confidence.tolist()
         if out.fallback is not None:
             d.update(ar_fallback=out.fallback.tolist())
         return d

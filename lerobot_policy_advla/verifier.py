@@ -76,6 +76,30 @@ def consensus_scores(drafts: Tensor) -> Tensor:
     return -pairwise_sq_distances(drafts).sum(-1) / max(M - 1, 1)
 
 
+def fused_scores(scores: Tensor, confidence: Tensor, weight: float) -> Tensor:
+    """Confidence-weighted fusion (HybridVLA-style, ours): verifier score + weight * the drafter's own confidence.
+
+    scores (B, M): the verify pass's score per draft (higher = better); confidence (B, M): the drafter's own
+    confidence in the same unit (masked drafts: the mean log-probability of their committed bin tokens,
+    nats/token, `masked_diffusion.commit_logprobs`), NaN where the drafter has none (flow drafts). A NaN is
+    replaced by the mean of the sample's finite confidences, so in ``drafter=both`` fusion re-ranks the masked
+    drafts by how far their confidence is from their own average and leaves the flow drafts where the verifier
+    put them. weight 0 returns `scores` itself (the choice is exactly argmin's). A sample without any finite
+    confidence (flow drafts only) raises: it has nothing to fuse.
+    """
+    if weight < 0 or weight != weight:
+        raise ValueError(f"weight must be >= 0. Got {weight!r}.")
+    known = torch.isfinite(confidence)
+    if not bool(known.any(1).all()):
+        rows = (~known.any(1)).nonzero().flatten().tolist()
+        raise ValueError(f"fused selection needs the drafter's confidence; sample(s) {rows} have none (flow drafts "
+                         "only). Use drafter='masked' or 'both', or another selection.")
+    if weight == 0:
+        return scores
+    mean = torch.where(known, confidence, 0.0).sum(1, keepdim=True) / known.sum(1, keepdim=True)  # (B, 1)
+    return scores + weight * torch.where(known, confidence, mean).to(scores.dtype)
+
+
 def select_drafts(
     scores: Tensor, rule: str, *, k: int = 1, generator: torch.Generator | None = None,
     drafts: Tensor | None = None,
