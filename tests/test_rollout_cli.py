@@ -204,6 +204,34 @@ def test_rtc_rollout_guides_the_drafts(checkpoint, tmp_path):
 
 
 @pytest.fixture(scope="module")
+def both_checkpoint(teleop_dataset, tmp_path_factory):
+    """The same tiny recipe trained with `--policy.drafter=both` (flow expert + masked head)."""
+    out = tmp_path_factory.mktemp("train_teleop_both") / "out"
+    policy = ["--policy.type=advla", "--policy.vlm_model_name=tiny", *TINY_POLICY, "--policy.drafter=both",
+              "--policy.mdm_num_bins=32", "--policy.mdm_steps=4"]
+    proc = run_cli(train_args("local/sim_teleop", teleop_dataset["root"], out, policy), cwd=out.parent)
+    return {"path": out / "checkpoints" / "000002" / "pretrained_model", "log": proc.stdout + proc.stderr}
+
+
+def test_rtc_rollout_of_a_both_checkpoint_with_fused_selection(both_checkpoint, tmp_path):
+    """`lerobot-rollout` (RTC engine) runs flow + masked drafts with `selection=fused` set on the command line:
+    the flow drafts are guided, the masked drafts get the leftover's first inference_delay steps fixed."""
+    duration = 3
+    actions, log = rollout(
+        both_checkpoint, tmp_path, "--inference.type=rtc", "--inference.rtc.execution_horizon=4",
+        "--inference.queue_threshold=4", f"--duration={duration}", "--policy.selection=fused",
+        "--policy.fusion_weight=0.5",
+    )
+    assert "RTC inference error" not in log and "Fatal error in RTC thread" not in log, log[-3000:]
+    assert json.loads((both_checkpoint["path"] / "config.json").read_text())["drafter"] == "both"
+    # ceil(4/2) flow drafts guided, floor(4/2) masked drafts with >= 1 fixed step (the delay is >= 1 after call 1)
+    assert re.search(r"ADVLA RTC guidance active: 2 draft\(s\) guided towards the previous chunk's leftover; "
+                     r"2 masked draft\(s\) with their first [1-4] step\(s\) fixed to it .*execution_horizon=4", log), \
+        log[-3000:]
+    check_executed(actions, min_count=duration * ROLLOUT_FPS // 3, max_count=duration * ROLLOUT_FPS + 1)
+
+
+@pytest.fixture(scope="module")
 def rollout_dataset(checkpoint, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rollout_rec")
     root = tmp / "rollout_test"
