@@ -6,6 +6,7 @@ removing a field breaks loading of existing checkpoints. Add fields, never renam
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
@@ -16,7 +17,9 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, random-init SmolVLM-architecture model
 
 InferenceMode = Literal["adv", "diffusion", "ar"]
-Selection = Literal["argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean"]
+Selection = Literal[
+    "argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean", "fused"
+]
 VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
@@ -89,7 +92,9 @@ class ADVLAConfig(PreTrainedConfig):
             ``first`` (the first draft, i.e. diffusion-only with verification logged), ``verified_consensus``
             (the most central draft among the better half by perplexity; see verifier.select_drafts),
             ``verified_mean`` (the mean of the better half by perplexity: not one of the drafts), ``draft_mean``
-            (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise).
+            (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise),
+            ``fused`` (drafter masked/both: the highest verifier score + `fusion_weight` * the drafter's own
+            confidence; see `fusion_weight`).
         selection_k: K for ``kth`` (1 = argmin).
         verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
             paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the
@@ -123,6 +128,13 @@ class ADVLAConfig(PreTrainedConfig):
         mdm_remask: None: committed tokens are final. A probability in (0, 1): committed tokens whose
             probability falls below it compete again for commitment (secondary re-masking).
         mdm_temperature: Sampling temperature of the masked drafts (Gumbel-max); 0 = greedy (all M identical).
+
+        fusion_weight: w of ``selection='fused'`` (confidence-weighted fusion, HybridVLA-style; ours): the draft
+            with the highest mean log-probability of its action text + w * its drafter's confidence runs. A
+            masked draft's confidence is the mean log-probability of its committed bin tokens (the round that
+            committed each), in nats/token like the verifier's score; flow drafts have none: with
+            ``drafter=both`` they get the mean confidence of the sample's masked drafts (neutral), and
+            ``drafter=flow`` refuses ``fused``. 0 = plain argmin (>= 0).
 
         verify_rounds: R, multi-round verification (0 = off, plain draft-and-verify). After each verification the
             best `verify_keep` drafts are re-noised to flow time `renoise_time` (x = t_r * noise + (1 - t_r) *
@@ -229,6 +241,7 @@ class ADVLAConfig(PreTrainedConfig):
     mdm_loss_weight: float = 1.0
     mdm_remask: float | None = None
     mdm_temperature: float = 1.0
+    fusion_weight: float = 1.0
 
     # Verification extensions (issue 13): multi-round verification, a learned verification head
     verify_rounds: int = 0
@@ -309,6 +322,14 @@ class ADVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"`mdm_remask` must be None (off) or a probability threshold in (0, 1). Got {self.mdm_remask!r}."
             )
+        if not (self.fusion_weight >= 0 and math.isfinite(self.fusion_weight)):
+            raise ValueError(f"`fusion_weight` must be a finite number >= 0. Got {self.fusion_weight!r}.")
+        if self.selection == "fused" and self.drafter == "flow":
+            raise ValueError(
+                "`selection='fused'` combines the verifier with the drafter's own confidence, and flow drafts have "
+                "none (the expert gives no likelihood of its draft). Got drafter='flow'; use --policy.drafter=both "
+                "or masked (a checkpoint trained with them), or another --policy.selection."
+            )
 
     def _validate_verify_extensions(self) -> None:
         _check_choice("verify_head", self.verify_head, VerifyHead)
@@ -323,6 +344,11 @@ class ADVLAConfig(PreTrainedConfig):
             )
         if not 0 < self.renoise_time <= 1:
             raise ValueError(f"`renoise_time` must be in (0, 1] (1 re-drafts from pure noise). Got {self.renoise_time!r}.")
+        if self.verify_rounds and self.selection == "fused":
+            raise ValueError(
+                "`verify_rounds` re-drafts with the flow expert, whose drafts have no confidence for "
+                "selection='fused'. Set --policy.verify_rounds=0 or another --policy.selection."
+            )
         if self.verify_rounds and self.selection == "draft_mean":
             raise ValueError(
                 "`verify_rounds` needs verified drafts, but selection='draft_mean' never verifies. Set "

@@ -67,11 +67,12 @@ def raw_batch(batch_size: int, horizon: int, seed: int = 0) -> dict:
 
 
 def write_dataset(root: Path, *, n_episodes: int = 4, episode_len: int = 24, fps: int = 10, seed: int = 0,
-                  repo_id: str = "local/advla_tiny") -> Path:
+                  repo_id: str = "local/advla_tiny", constant_action_dim: int | None = None) -> Path:
     """A LeRobot v3 dataset on disk: two cameras of different sizes, state, action and task strings.
 
     The action is a smooth, learnable function of the state (a point moving towards a per-task goal), so a
-    short training run has something to fit.
+    short training run has something to fit. `constant_action_dim`: that action dimension is +1 or -1 for a
+    whole episode (alternating), like a gripper held open or closed: LeRobot's aggregated q01 == q99 there.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -89,6 +90,8 @@ def write_dataset(root: Path, *, n_episodes: int = 4, episode_len: int = 24, fps
         state = rng.uniform(-1, 1, STATE_DIM).astype(np.float32)
         for _ in range(episode_len):
             action = (state + 0.3 * (goal - state)).astype(np.float32)
+            if constant_action_dim is not None:
+                action[constant_action_dim] = 1.0 if ep % 2 == 0 else -1.0
             frame = {k: rng.integers(0, 255, (s[1], s[2], s[0]), dtype=np.uint8) for k, s in CAMERAS.items()}
             frame.update({"observation.state": state.copy(), "action": action, "task": task})
             ds.add_frame(frame)
