@@ -370,32 +370,40 @@ def render_markdown(result: dict) -> str:
 
 
 def readme_summary(result: dict) -> str:
-    """The README block: the converged budget's headline rows, written by `report` (never by hand)."""
-    step = str(max(int(s) for s in result["heldout"]))
-    res = result["heldout"][step]
-    rules = res["rules"]
-    rows = ["", f"Learned verification head and multi-round verification on the verification sweep's budget {step} "
-            f"checkpoint ({res['frames']} held-out frames, the same 8 drafts under every rule; "
-            f"[full report](benchmarks/results/verify_extensions.md), machine: {common.machine_line(result['machine'])}):",
-            "", "| rule | chosen - random MSE [95% CI] | rank corr. with error |", "|---|---|---|"]
-    for name in ("mean (paper)", "consensus (no VLM)", "head only", "mean + 1 * head",
-                 "draft_mean (no VLM; not a draft)"):
-        if name in rules:
-            r = rules[name]
-            rows.append(f"| {name} | {r['minus_random']:+.4f} {_ci(r['ci95_episodes'])} | "
-                        f"{_f(r['rank_corr_with_error'], 3)} |")
-    for name, rr in res["rounds"].items():
-        r = rr[-1]
-        rows.append(f"| {name}, {r['round']} extra rounds ({r['drafts_verified']} drafts) | {r['minus_random']:+.4f} "
-                    f"{_ci(r['ci95_episodes'])} | - |")
-    sim = result.get("sim", {}).get(step)
-    if sim:
-        rows += ["", "Simulation (same episodes): " + ", ".join(
+    """The README block: every budget's headline rows, written by `report` (never by hand)."""
+    steps = sorted(result["heldout"], key=int)
+    res0 = result["heldout"][steps[-1]]
+    rows = ["", f"Held-out chunk error on the verification sweep's checkpoints ({res0['frames']} frames of the held-out "
+            "episodes, the same 8 drafts under every rule; chosen - random MSE [95% CI over episodes], < 0 = better "
+            f"than `diffusion`; [full report](benchmarks/results/verify_extensions.md); machine: "
+            f"{common.machine_line(result['machine'])}):", "",
+            "| steps | paper (perplexity) | consensus (no VLM) | head only (no LM pass) | perplexity + 1 x head | "
+            "head only - paper | head only - consensus | rank corr. paper / consensus / head |",
+            "|---|---|---|---|---|---|---|---|"]
+    for step in steps:
+        r = result["heldout"][step]["rules"]
+        cells = [f"{r[n]['minus_random']:+.4f} {_ci(r[n]['ci95_episodes'])}"
+                 for n in ("mean (paper)", "consensus (no VLM)", "head only", "mean + 1 * head")]
+        h = r["head only"]
+        paired = [f"{h[k]['mean']:+.4f} {_ci(h[k]['ci95_episodes'])}" for k in ("minus mean (paper)",
+                                                                              "minus consensus (no VLM)")]
+        corr = " / ".join(f"{r[n]['rank_corr_with_error']:.2f}" for n in ("mean (paper)", "consensus (no VLM)",
+                                                                          "head only"))
+        rows.append(f"| {step} | " + " | ".join(cells + paired) + f" | {corr} |")
+    rows += ["", "Multi-round verification from the same drafts (R = 2 extra rounds, 24 drafts verified), minus "
+             "round 0 (the one-shot rule): " + "; ".join(
+                 f"{step}: " + ", ".join(f"{name} {rr[-1]['minus_round0']['mean']:+.4f} "
+                                         f"{_ci(rr[-1]['minus_round0']['ci95_episodes'])}"
+                                         for name, rr in result["heldout"][step]["rounds"].items())
+                 for step in steps) + "."]
+    for step, sim in sorted(result.get("sim", {}).items(), key=lambda kv: int(kv[0])):
+        rows += ["", f"MetaWorld success at {step} steps (the same 20 (task, seed) episodes per variant): " + ", ".join(
             f"{n} {r['successes']}/{r['episodes']}" for n, r in sim["modes"].items()) + "."]
     lat = result.get("latency")
     if lat:
-        rows += ["", "Latency (median ms per chunk, batch 1): " + ", ".join(
-            f"{n} {r['median_ms']:.0f}" for n, r in lat["variants"].items()) + "."]
+        rows += ["", f"Latency per chunk (median ms, batch 1, {lat['frames']} frames x {lat['rounds']} interleaved "
+                 "rounds): " + ", ".join(f"{n} {r['median_ms']:.0f} ({r['median_vs_diffusion']:.2f}x diffusion)"
+                                          for n, r in lat["variants"].items()) + "."]
     return "\n".join(rows) + "\n"
 
 
