@@ -415,7 +415,8 @@ def plot(result: dict, path: Path) -> None:
 
     steps = sorted(result["heldout"], key=int)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for name in ("mean (paper)", "head only", "mean + 1 * head", "draft_mean (no VLM; not a draft)"):
+    for name in ("mean (paper)", "consensus (no VLM)", "head only", "mean + 1 * head",
+                 "draft_mean (no VLM; not a draft)"):
         ys = [result["heldout"][s]["rules"].get(name) for s in steps]
         if all(ys):
             axes[0].errorbar([int(s) for s in steps], [y["minus_random"] for y in ys], marker="o", capsize=3,
