@@ -17,7 +17,6 @@ D VLM width, V vocabulary.
 
 from __future__ import annotations
 
-import contextvars
 import logging
 from collections import deque
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ from torch import Tensor, nn
 
 from . import flow_matching as fm
 from . import masked_diffusion as md
-from .backbone import VLMBackbone, build_backbone, build_tokenizer
+from .backbone import TinySpec, VLMBackbone, build_backbone, build_tokenizer, expand_cache, next_positions
 from .configuration_advla import ADVLAConfig
 from .expert import ActionExpert, ExpertContext
 from .image_ops import resize_with_pad
@@ -38,29 +37,6 @@ from .textual_fast import make_codec
 from .verifier import draft_spread, select_drafts, sequence_scores, token_logprobs
 
 logger = logging.getLogger(__name__)
-
-# Set while `ADVLAPolicy.from_pretrained` builds the instance: the checkpoint carries all weights, so the
-# backbone is built from its config only (no second download of the base VLM's weights).
-_BUILDING_FROM_CHECKPOINT: contextvars.ContextVar[bool] = contextvars.ContextVar("advla_from_ckpt", default=False)
-# The `drafter` a checkpoint was trained with, while `from_pretrained` builds it: a masked/both checkpoint keeps its
-# masked head (its weights are in the file) even when run with --policy.drafter=flow.
-_CHECKPOINT_DRAFTER: contextvars.ContextVar[str | None] = contextvars.ContextVar("advla_ckpt_drafter", default=None)
-
-
-def expand_cache(cache, repeats: int):
-    """A new DynamicCache whose batch is repeated `repeats` times (row b -> rows b*r .. b*r+r-1).
-
-    The input cache is left untouched (verification appends the action tokens to the cache it is given).
-    The rows go to DynamicCache as broadcast views (no copy at all for a batch of 1, a robot's query), and
-    DynamicCache copies them once into its own tensors: one copy of the prefix instead of two.
-    """
-    from transformers import DynamicCache
-
-    def rows(x: Tensor) -> Tensor:  # (B, h, P, d) -> (B*r, h, P, d), row b -> rows b*r .. b*r+r-1
-        return x.unsqueeze(1).expand(x.shape[0], repeats, *x.shape[1:]).flatten(0, 1)
-
-    return DynamicCache(tuple((rows(k), rows(v), sw) for k, v, sw in cache))
-
 
 def pad_sequences(seqs: list[list[int]], pad_id: int, *, side: str, device) -> tuple[Tensor, Tensor]:
     """Pad token-id lists to (N, T_max) ids and a bool mask (True = real token)."""
@@ -106,7 +82,7 @@ class Prefix:
 
     cache: object  # transformers DynamicCache over the P prefix positions
     pad_mask: Tensor  # (B, P) bool, True = real token
-    next_position: Tensor  # (B,) position id of the first action token
+    next_position: Tensor  # (B,) position id of the first action token (`backbone.continue_positions` from it)
     last_logits: Tensor  # (B, V) logits at the last prefix position (predict the first action token)
     context: ExpertContext  # the expert's cross-attention K/V of f_c
 
@@ -175,20 +151,20 @@ class ADVLAModel(nn.Module):
         img_mask = torch.ones(embeds.shape[0], embeds.shape[1] - txt.shape[1], dtype=torch.bool, device=embeds.device)
         return embeds, torch.cat([img_mask, prompt_mask.bool()], dim=1)
 
-    @staticmethod
-    def positions(mask: Tensor) -> Tensor:
-        """Position ids that skip padding: (B, L) bool -> (B, L) long."""
-        return (mask.long().cumsum(-1) - 1).clamp_min(0)
+    def positions(self, mask: Tensor, image_sizes=()) -> Tensor:
+        """Position ids of [image blocks (one per camera, side S in `image_sizes`)][tokens], skipping padding:
+        (B, L) bool -> (B, L) long, or (3, B, L) for M-RoPE families. The backbone owns the scheme."""
+        return self.backbone.positions(mask, image_sizes)
 
     def prefill(self, images: list[Tensor], prompt_ids: Tensor, prompt_mask: Tensor) -> Prefix:
         embeds, pad_mask = self.embed_prefix(images, prompt_ids, prompt_mask)
-        hidden, cache = self.backbone.run_lm(
-            embeds, pad_mask.long(), self.positions(pad_mask), past_key_values=None, use_cache=True
-        )  # (B, P, D)
+        pos = self.positions(pad_mask, [x.shape[-1] for x in images])
+        attn = self.backbone.attention_mask(pad_mask, prefix_length=pad_mask.shape[1])  # prefix-LMs: bidirectional
+        hidden, cache = self.backbone.run_lm(embeds, attn, pos, past_key_values=None, use_cache=True)  # (B, P, D)
         return Prefix(
             cache=cache,
             pad_mask=pad_mask,
-            next_position=pad_mask.long().sum(-1),  # (B,)
+            next_position=next_positions(pos, pad_mask),  # (B,)
             last_logits=self.backbone.lm_logits(hidden[:, -1]),  # (B, V): prompt is left padded
             context=self.expert.encode_context(hidden, pad_mask),
         )
@@ -239,7 +215,7 @@ class ADVLAModel(nn.Module):
         repeats = ids.shape[0] // prefix.pad_mask.shape[0]
         cache = expand_cache(prefix.cache, repeats)
         attn = torch.cat([prefix.pad_mask.repeat_interleave(repeats, 0), mask], dim=1).long()  # (B*M, P+T)
-        pos = prefix.next_position.repeat_interleave(repeats, 0)[:, None] + torch.arange(ids.shape[1], device=ids.device)
+        pos = self.backbone.continue_positions(prefix.next_position.repeat_interleave(repeats, 0), ids.shape[1])
         hidden, _ = self.backbone.run_lm(self.backbone.embed_tokens(ids), attn, pos, past_key_values=cache, use_cache=True)
         rows = torch.arange(ids.shape[0], device=ids.device) // repeats  # draft n belongs to sample n // M
         if not grammar_only:
@@ -288,10 +264,13 @@ class ADVLAModel(nn.Module):
         P = prefix_embeds.shape[1]
         embeds = torch.cat([prefix_embeds, self.backbone.embed_tokens(act_ids).to(prefix_embeds.dtype)], dim=1)
         mask = torch.cat([prefix_mask, act_mask], dim=1)  # (B, P+T)
+        sizes = [x.shape[-1] for x in images]
         if self.config.drafter == "flow":
-            hidden, _ = self.backbone.run_lm(embeds, mask.long(), self.positions(mask))  # (B, P+T, D)
+            attn = self.backbone.attention_mask(mask, prefix_length=P)  # prefix-LMs: bidirectional over the prefix
+            hidden, _ = self.backbone.run_lm(embeds, attn, self.positions(mask, sizes))  # (B, P+T, D)
         else:  # the same forward with the masked block appended behind the text (one 4-D mask)
-            hidden, mdm_out = self.masked_block_loss(embeds, prefix_mask, act_mask, actions, action_is_pad, mdm_mask)
+            hidden, mdm_out = self.masked_block_loss(embeds, prefix_mask, act_mask, actions, action_is_pad, mdm_mask,
+                                                     image_sizes=sizes)
         # L_AR: positions P-1 .. P+T-2 predict the T action tokens (teacher forcing)
         logits = self.backbone.lm_logits(hidden[:, P - 1 : -1])  # (B, T, V)
         ce = nn.functional.cross_entropy(logits.float().transpose(1, 2), act_ids, reduction="none")  # (B, T)
@@ -329,7 +308,8 @@ class ADVLAModel(nn.Module):
         return md.to_attention_mask(allowed, getattr(cfg, "_attn_implementation", None) or "sdpa", dtype)
 
     def masked_block_loss(self, embeds: Tensor, prefix_mask: Tensor, act_mask: Tensor, actions: Tensor,
-                          action_is_pad: Tensor | None, mdm_mask: Tensor | None) -> tuple[Tensor, dict[str, Tensor]]:
+                          action_is_pad: Tensor | None, mdm_mask: Tensor | None,
+                          image_sizes=()) -> tuple[Tensor, dict[str, Tensor]]:
         """One VLM forward over [prefix][action text][masked block]: hidden (B, P+T, D) and L_MDM.
 
         embeds (B, P+T, D) and the masks are `compute_loss`'s; the block takes positions right after the prefix
@@ -344,11 +324,15 @@ class ADVLAModel(nn.Module):
         block_ids = torch.where(mdm_mask, torch.full_like(targets, head.mask_id), targets)
         block = head.embed(block_ids).to(embeds.dtype)  # (B, N, D)
         allowed = md.joint_allowed(prefix_mask, act_mask, N)  # (B, 1, P+T+N, P+T+N)
+        if getattr(self.backbone, "prefix_lm", False):  # image + prompt attend each other both ways
+            allowed[:, :, :P, :P] |= prefix_mask.bool()[:, None, None, :]
         mask = torch.cat([prefix_mask, act_mask], dim=1)
-        block_pos = prefix_mask.long().sum(-1, keepdim=True) + torch.arange(N, device=embeds.device)  # (B, N)
+        pos = self.positions(mask, image_sizes)  # (B, P+T) or (3, B, P+T)
+        block_pos = self.backbone.continue_positions(next_positions(pos[..., :P], prefix_mask), N)  # (B, N)
+        block_pos = block_pos.expand(*pos.shape[:-1], N)  # the M-RoPE axes share text positions
         hidden, _ = self.backbone.run_lm(
             torch.cat([embeds, block], dim=1), self._attention_mask(allowed, embeds.dtype),
-            torch.cat([self.positions(mask), block_pos], dim=1),
+            torch.cat([pos, block_pos], dim=-1),
         )  # (B, P+T+N, D)
         logits = head.logits(hidden[:, -N:])  # (B, N, K)
         valid = None if action_is_pad is None else (~action_is_pad.bool()).repeat_interleave(self.action_dim, dim=1)
@@ -369,7 +353,7 @@ class ADVLAModel(nn.Module):
         N = tokens.shape[1]
         block = head.embed(tokens)
         allowed = md.cached_block_allowed(prefix.pad_mask.repeat_interleave(repeats, 0), N)  # (B*M, 1, N, P+N)
-        pos = prefix.next_position.repeat_interleave(repeats, 0)[:, None] + torch.arange(N, device=tokens.device)
+        pos = self.backbone.continue_positions(prefix.next_position.repeat_interleave(repeats, 0), N)
         hidden, _ = self.backbone.run_lm(block, self._attention_mask(allowed, block.dtype), pos,
                                          past_key_values=cache, use_cache=True)  # (B*M, N, D)
         cache.crop(P)
@@ -639,7 +623,8 @@ class ADVLAModel(nn.Module):
                 break
             attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=device)], dim=1)
             hidden, cache = self.backbone.run_lm(
-                self.backbone.embed_tokens(next_ids), attn, pos[:, None], past_key_values=cache, use_cache=True
+                self.backbone.embed_tokens(next_ids), attn, self.backbone.continue_positions(pos, 1),
+                past_key_values=cache, use_cache=True,
             )
             pos = pos + 1
             logits = self.grammar_logits(hidden[:, -1])  # (B, K)
@@ -661,17 +646,21 @@ class ADVLAPolicy(PreTrainedPolicy):
     config_class = ADVLAConfig
     name = "advla"
 
-    def __init__(self, config: ADVLAConfig, dataset_stats=None, **kwargs):
+    def __init__(self, config: ADVLAConfig, dataset_stats=None, *, from_checkpoint: bool = False,
+                 checkpoint_drafter: str | None = None, **kwargs):
+        """`from_checkpoint` / `checkpoint_drafter` are set by `from_pretrained` only: the checkpoint carries every
+        weight, so the backbone is built from its config (no second download of the base VLM's weights), and a
+        masked/both checkpoint keeps its masked head (its weights are in the file) even when run with
+        --policy.drafter=flow."""
         super().__init__(config)
         config.validate_features()
         self.config = config
         self.tokenizer = build_tokenizer(config.vlm_model_name)
-        if _BUILDING_FROM_CHECKPOINT.get() and config.load_vlm_weights:
-            backbone = build_backbone(_replace(config, load_vlm_weights=False), self.tokenizer)
-        else:
-            backbone = build_backbone(config, self.tokenizer)
-        saved_drafter = _CHECKPOINT_DRAFTER.get()
-        masked_head = None if saved_drafter is None else saved_drafter != "flow"
+        backbone = build_backbone(
+            config.vlm_model_name, load_weights=config.load_vlm_weights and not from_checkpoint, dtype=config.dtype,
+            tiny=TinySpec.from_config(config),
+        )
+        masked_head = None if checkpoint_drafter is None else checkpoint_drafter != "flow"
         self.model = ADVLAModel(config, backbone, self.tokenizer, config.action_feature.shape[0], masked_head=masked_head)
         self.init_rtc_processor()
         self._set_requires_grad()
@@ -686,6 +675,7 @@ class ADVLAPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *, config=None, strict: bool = True, **kwargs):
+        from lerobot.configs.policies import PreTrainedConfig
         from safetensors import SafetensorError
 
         from .checkpoint_checks import check_is_advla_checkpoint, unreadable_weights_error
@@ -693,8 +683,6 @@ class ADVLAPolicy(PreTrainedPolicy):
         hub = {k: kwargs[k] for k in ("revision", "cache_dir", "force_download", "token", "local_files_only",
                                       "proxies", "resume_download") if k in kwargs}
         if config is not None:  # built by a script (CLI overrides, env/dataset features): check it fits first
-            from lerobot.configs.policies import PreTrainedConfig
-
             from .envs import check_checkpoint_fits
 
             saved = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub)
@@ -703,16 +691,13 @@ class ADVLAPolicy(PreTrainedPolicy):
             drafter = getattr(saved, "drafter", "flow")
         else:
             check_is_advla_checkpoint(pretrained_name_or_path, **hub)
-            drafter = None  # LeRobot loads the checkpoint's own config: its drafter builds the same modules
-        token = _BUILDING_FROM_CHECKPOINT.set(True)
-        drafter_token = _CHECKPOINT_DRAFTER.set(drafter)
-        try:
-            return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, **kwargs)
+            # the checkpoint's own config (LeRobot would load it too): its drafter builds the same modules
+            config, drafter = PreTrainedConfig.from_pretrained(pretrained_name_or_path, **hub), None
+        try:  # LeRobot passes the extra keywords on to __init__ (`cls(config, **kwargs)`)
+            return super().from_pretrained(pretrained_name_or_path, config=config, strict=strict, from_checkpoint=True,
+                                           checkpoint_drafter=drafter, **kwargs)
         except SafetensorError as e:
             raise unreadable_weights_error(pretrained_name_or_path, e) from e
-        finally:
-            _CHECKPOINT_DRAFTER.reset(drafter_token)
-            _BUILDING_FROM_CHECKPOINT.reset(token)
 
     def init_rtc_processor(self) -> None:
         """(Re)build the RTC processor from `config.rtc_config` (None removes it).
@@ -890,11 +875,12 @@ class ADVLAPolicy(PreTrainedPolicy):
                                    dataset_meta=dataset_meta)
 
     def _get_default_peft_targets(self) -> dict:
-        """`--peft.method_type=LORA` defaults: LoRA on the VLM text model's q/k/v/o attention projections; the
+        """`--peft.method_type=LORA` defaults: LoRA on the VLM text model's q/k/v/o attention projections (the
+        regex is the backbone adapter's `lora_target_modules`, each family's module path); the
         expert (ADVLA's new, task-specific module) is trained fully and saved with the adapter (modules_to_save).
         Override with --peft.target_modules / --peft.full_training_modules."""
         return {
-            "target_modules": r"model\.backbone\.vlm\.model\.text_model\.layers\.\d+\.self_attn\.(q|k|v|o)_proj",
+            "target_modules": r"model\.backbone\." + self.model.backbone.lora_target_modules,  # the family's own
             "modules_to_save": ["model.expert"],
         }
 
@@ -916,16 +902,6 @@ def check_drafter_override(saved, runtime, checkpoint: str) -> None:
             "was trained with drafter='flow' and has none. Evaluate it with --policy.drafter=flow (the default), or "
             "train a checkpoint with --policy.drafter=both (it can then run flow, masked or both)."
         )
-
-
-def _replace(config: ADVLAConfig, **changes) -> ADVLAConfig:
-    """A shallow copy of `config` with some fields changed (without re-running validation side effects)."""
-    import copy
-
-    new = copy.copy(config)
-    for k, v in changes.items():
-        setattr(new, k, v)
-    return new
 
 
 __all__ = ["ADVLAModel", "ADVLAOutput", "ADVLAPolicy", "Prefix", "expand_cache"]

@@ -196,12 +196,15 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
     """Tokenizes `advla_prompt` with the backbone's tokenizer into left-padded ids and a bool mask.
 
     The tokenizer is rebuilt from `vlm_model_name` on load (``tiny`` is built in code, others come from
-    AutoTokenizer), so the step survives save/reload without the tokenizer object being serialized.
+    AutoTokenizer), so the step survives save/reload without the tokenizer object being serialized. The family's
+    `backbone.PromptFraming` is applied here (Gemma / PaliGemma: BOS before the prompt); image start/end tokens
+    are the backbone's (`embed_images`), since the images' embeddings go straight into the sequence.
     """
 
     vlm_model_name: str = "tiny"
     max_length: int = 160
     _tokenizer: Any = field(default=None, init=False, repr=False)
+    _framing: Any = field(default=None, init=False, repr=False)
 
     @property
     def tokenizer(self):
@@ -210,6 +213,14 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
 
             self._tokenizer = build_tokenizer(self.vlm_model_name)
         return self._tokenizer
+
+    @property
+    def framing(self):
+        if self._framing is None:
+            from .backbone import prompt_framing
+
+            self._framing = prompt_framing(self.vlm_model_name)
+        return self._framing
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         from .modeling_advla import pad_sequences
@@ -220,6 +231,8 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
         if prompts is None:
             raise KeyError(f"No `{PROMPT_KEY}` in the transition: `advla_prompt_processor` must run before this step.")
         seqs = self.tokenizer(list(prompts), add_special_tokens=False)["input_ids"]
+        if self.framing.bos:
+            seqs = [[self.tokenizer.bos_token_id, *s] for s in seqs]
         longest = max(len(s) for s in seqs)
         if longest > self.max_length:
             raise ValueError(

@@ -50,7 +50,7 @@ def test_random_init_from_config_differs_from_pretrained(smolvlm_dir):
     from transformers import AutoModelForImageTextToText
 
     cfg = tiny_config(vlm_model_name=str(smolvlm_dir), load_vlm_weights=False)
-    backbone = build_backbone(cfg, None)
+    backbone = build_backbone(cfg.vlm_model_name, load_weights=False)
     reference = AutoModelForImageTextToText.from_pretrained(smolvlm_dir).state_dict()
     mine = backbone.vlm.state_dict()
     assert mine.keys() == reference.keys()
@@ -72,4 +72,4 @@ def test_unsupported_family_names_the_supported_ones(tmp_path):
 
     LlamaConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64).save_pretrained(tmp_path)
     with pytest.raises(NotImplementedError, match="smolvlm"):
-        build_backbone(tiny_config(vlm_model_name=str(tmp_path)), None)
+        build_backbone(str(tmp_path))
