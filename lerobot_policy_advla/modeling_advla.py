@@ -655,11 +655,11 @@ class ADVLAPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.tokenizer = build_tokenizer(config.vlm_model_name)
-        backbone = build_backbone(
+        backbone = build_backbone(  # first: an unsupported family is refused before anything else is loaded
             config.vlm_model_name, load_weights=config.load_vlm_weights and not from_checkpoint, dtype=config.dtype,
             tiny=TinySpec.from_config(config),
         )
+        self.tokenizer = build_tokenizer(config.vlm_model_name)
         masked_head = None if checkpoint_drafter is None else checkpoint_drafter != "flow"
         self.model = ADVLAModel(config, backbone, self.tokenizer, config.action_feature.shape[0], masked_head=masked_head)
         self.init_rtc_processor()
