@@ -76,26 +76,34 @@ def sharp(family_dirs, request):
         if family not in cache:
             torch.manual_seed(0)
             cfg = _config(family_dirs[family], family)
-            policy = ADVLAPolicy(cfg).eval()
-            bb = policy.model.backbone
-            with torch.no_grad():
-                for layer in bb.text_model.layers:
-                    att = layer.self_attn
-                    for proj, gain in ((att.q_proj, SHARP_QK), (att.k_proj, SHARP_QK), (att.v_proj, SHARP_VO),
-                                       (att.o_proj, SHARP_VO)):
-                        proj.weight.mul_(gain)
-                if bb.lm_head.weight is not bb.text_model.get_input_embeddings().weight:
-                    bb.lm_head.weight.mul_(SHARP_HEAD)
-                else:  # tied (Gemma): sharpen through the final norm's gain instead of the shared table
-                    bb.text_model.norm.weight.add_(1.0).mul_(SHARP_HEAD).sub_(1.0)
-            pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
-            raw = raw_batch(2, cfg.chunk_size, seed=1)
-            raw["task"] = ["pick", "press the blue button on the left side of the table, then close the top drawer "
-                                   "slowly and put the green block back into the bowl"]
-            cache[family] = (policy, pre(raw))
+            policy = _sharpen(ADVLAPolicy(cfg).eval())
+            cache[family] = (policy, _padded_batch(cfg))
         return cache[family]
 
     return get
+
+
+@torch.no_grad()
+def _sharpen(policy):
+    bb = policy.model.backbone
+    for layer in bb.text_model.layers:
+        att = layer.self_attn
+        for proj, gain in ((att.q_proj, SHARP_QK), (att.k_proj, SHARP_QK), (att.v_proj, SHARP_VO),
+                           (att.o_proj, SHARP_VO)):
+            proj.weight.mul_(gain)
+    if bb.lm_head.weight is not bb.text_model.get_input_embeddings().weight:
+        bb.lm_head.weight.mul_(SHARP_HEAD)
+    else:  # tied (Gemma): sharpen through the final norm's gain instead of the shared table
+        bb.text_model.norm.weight.add_(1.0).mul_(SHARP_HEAD).sub_(1.0)
+    return policy
+
+
+def _padded_batch(cfg):
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    raw = raw_batch(2, cfg.chunk_size, seed=1)
+    raw["task"] = ["pick", "press the blue button on the left side of the table, then close the top drawer "
+                           "slowly and put the green block back into the bowl"]
+    return pre(raw)
 
 
 def _inputs(policy, batch):
@@ -351,3 +359,58 @@ def test_unknown_family_is_refused_with_the_supported_list(tmp_path):
     msg = str(err.value)
     assert "'llama'" in msg and all(f in msg for f in ("qwen2_5_vl", "paligemma", "internvl", "smolvlm", "tiny"))
     assert "Expected one of" in msg and "Qwen/Qwen2.5-VL-3B-Instruct" in msg
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_masked_drafter_trains_and_drafts_on_the_family(family, family_dirs):
+    """drafter=both: the masked block's positions continue after the prefix (M-RoPE: on all three axes) and, for a
+    prefix-LM, image + prompt stay bidirectional in the joint 4-D mask; both drafters' drafts are verified."""
+    torch.manual_seed(0)
+    cfg = _config(family_dirs[family], family, drafter="both", mdm_steps=2)
+    policy = ADVLAPolicy(cfg)
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(2, cfg.chunk_size))
+    loss, logs = policy.forward(batch)
+    assert all(math.isfinite(logs[k]) for k in ("loss_ar", "loss_fm", "loss_mdm"))
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.model.mdm.parameters())
+    policy.eval()
+    chunk = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (2, cfg.chunk_size, ACTION_DIM) and torch.isfinite(chunk).all()
+    assert set(policy.last_diagnostics["chosen_drafter"]) <= {"flow", "masked"}
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@torch.no_grad()
+def test_masked_block_sees_the_same_context_in_training_and_over_the_cache(family, family_dirs):
+    """The all-[MASK] block's head logits in the joint training forward ([prefix][text][block], 4-D mask) equal
+    those over the cached prefix (decoding's first round), so the block's positions and the prefix's attention
+    (bidirectional for PaliGemma) agree between the two; a +1 position shift on the cached side breaks it."""
+    torch.manual_seed(0)
+    cfg = _config(family_dirs[family], family, drafter="masked")
+    policy = _sharpen(ADVLAPolicy(cfg).eval())
+    model, batch = policy.model, _padded_batch(cfg)
+    images, ids, mask = _inputs(policy, batch)
+    head, N = model.mdm, cfg.chunk_size * ACTION_DIM
+    seen, logits_fn = [], head.logits
+    head.logits = lambda h: seen.append(logits_fn(h)) or seen[-1]
+    try:
+        model.compute_loss(images, ids, mask, batch["action"], mdm_mask=torch.ones(2, N, dtype=torch.bool))
+        prefix = model.prefill(images, ids, mask)
+        tokens = torch.full((2, N), head.mask_id)
+        cached = model.masked_block_logits(prefix, tokens, model_cache(prefix), 1)
+        shifted = dataclasses.replace(prefix, next_position=prefix.next_position + 1)
+        wrong = model.masked_block_logits(shifted, tokens, model_cache(prefix), 1)
+    finally:
+        head.logits = logits_fn
+    training = seen[0]
+    scale = float(training.std())
+    err, miss = float((cached - training).abs().max()), float((wrong - training).abs().max())
+    assert err <= 1e-4 * scale, f"{family}: training vs cached block logits differ by {err:.2e} (scale {scale:.3g})"
+    assert miss > 100 * 1e-4 * scale, f"{family}: a +1 shift of the block went unnoticed ({miss:.2e})"
+
+
+def model_cache(prefix):
+    from lerobot_policy_advla.backbone import expand_cache
+
+    return expand_cache(prefix.cache, 1)
