@@ -119,7 +119,7 @@ def adv_phases(model, images, ids, mask, noise: torch.Tensor, clock: PhaseClock 
     if floor:
         cache = expand_cache(prefix.cache, M)
         attn = torch.cat([prefix.pad_mask.repeat_interleave(M, 0), act_mask], dim=1).long()
-        pos = prefix.next_position.repeat_interleave(M, 0)[:, None] + torch.arange(act_ids.shape[1], device=act_ids.device)
+        pos = model.backbone.continue_positions(prefix.next_position.repeat_interleave(M, 0), act_ids.shape[1])
         emb = model.backbone.embed_tokens(act_ids)
         clock.start()
         hidden, _ = model.backbone.run_lm(emb, attn, pos, past_key_values=cache, use_cache=True)
@@ -150,8 +150,9 @@ def ar_teacher_forced(model, images, ids, mask, target_ids: torch.Tensor, target
                 model._constrained_argmax(logits[b], texts[b])
                 texts[b] += pieces[b][j]
         attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=attn.device)], dim=1)
-        hidden, cache = model.backbone.run_lm(model.backbone.embed_tokens(target_ids[:, j : j + 1]), attn, pos[:, None],
-                                              past_key_values=cache, use_cache=True)
+        hidden, cache = model.backbone.run_lm(model.backbone.embed_tokens(target_ids[:, j : j + 1]), attn,
+                                              model.backbone.continue_positions(pos, 1), past_key_values=cache,
+                                              use_cache=True)
         pos = pos + 1
         logits = model.grammar_logits(hidden[:, -1])
     model.codec.decode(texts)

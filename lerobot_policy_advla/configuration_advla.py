@@ -53,10 +53,13 @@ class ADVLAConfig(PreTrainedConfig):
         normalization_mapping: Normalization per feature type. Quantiles map the 1st..99th percentile to
             [-1, 1], FAST's recommendation for DCT coefficients and what the 256-bin state text assumes.
         image_size: Side of the square the cameras are resized (with padding) to. None: the backbone's
-            native size (512 for SmolVLM2, `tiny_image_size` for the tiny backbone).
+            native size (512 for SmolVLM2, 224 for Qwen2.5-VL (a multiple of 28 there), the vision config's for
+            PaliGemma (224) and InternVL3.5 (448), `tiny_image_size` for the tiny backbone); docs/backbones.md.
 
-        vlm_model_name: Hub id or local folder of a SmolVLM / Idefics3 model, or ``tiny`` for the built-in
-            offline backbone (random init from code, seeded; tokenizer built in code, one token per digit).
+        vlm_model_name: Hub id or local folder of a SmolVLM2 / Idefics3, Qwen2.5-VL, PaliGemma / PaliGemma 2 or
+            InternVL3.5 (transformers format, ``-HF``) model, or ``tiny`` for the built-in offline backbone
+            (random init from code, seeded; tokenizer built in code, one token per digit). Other families are
+            refused with the list of supported ones (`backbone.SUPPORTED_FAMILIES`).
         load_vlm_weights: Load the backbone's pretrained weights (Hub id or folder). False builds the
             architecture from its config with random weights. Ignored for ``tiny`` and when loading an
             ADVLA checkpoint (its own weights are used).

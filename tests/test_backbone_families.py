@@ -414,3 +414,36 @@ def model_cache(prefix):
     from lerobot_policy_advla.backbone import expand_cache
 
     return expand_cache(prefix.cache, 1)
+
+
+@pytest.mark.slow  # heavy tier: one lerobot-train run per family (~1-2 min each on 2 cores)
+@pytest.mark.parametrize("family", FAMILIES)
+def test_lerobot_train_20_steps_then_the_checkpoint_drives_the_policy(family, family_dirs, tmp_path):
+    import json
+
+    from helpers import cli, run_cli, write_dataset
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    dataset = write_dataset(tmp_path / "ds", n_episodes=2, episode_len=16)
+    out, steps = tmp_path / "out", 20
+    extra = [f"--policy.image_size={QWEN_IMAGE_SIZE}"] if family == "qwen2_5_vl" else []
+    proc = run_cli([
+        cli("lerobot-train"), "--policy.type=advla", f"--policy.vlm_model_name={family_dirs[family]}",
+        "--policy.load_vlm_weights=true", "--policy.device=cpu", "--policy.chunk_size=8", "--policy.n_action_steps=4",
+        "--policy.num_drafts=4", "--policy.expert_hidden_size=64", "--policy.expert_num_layers=2",
+        "--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=5", *extra,
+        "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}", f"--steps={steps}", "--batch_size=2",
+        "--num_workers=0", f"--save_freq={steps}", "--log_freq=5", f"--output_dir={out}", "--wandb.enable=false",
+        "--seed=1000",
+    ], cwd=tmp_path)
+    losses = [float(m) for m in re.findall(r"step:\S+ .*? loss:([0-9.]+)", proc.stdout + proc.stderr)]
+    assert len(losses) == steps // 5 and all(math.isfinite(x) for x in losses), (proc.stdout + proc.stderr)[-3000:]
+    ckpt = out / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    assert json.loads((ckpt / "config.json").read_text())["vlm_model_name"] == str(family_dirs[family])
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    policy = ADVLAPolicy.from_pretrained(ckpt)
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(ckpt))
+    raw = raw_batch(2, cfg.chunk_size)
+    chunk = policy.predict_action_chunk(pre({k: v for k, v in raw.items() if k not in ("action", "action_is_pad")}))
+    assert chunk.shape == (2, cfg.chunk_size, ACTION_DIM) and torch.isfinite(chunk).all()

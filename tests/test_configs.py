@@ -3,7 +3,7 @@
 Every config is parsed by LeRobot's own parser (`TrainPipelineConfig.from_pretrained(path, cli_args=...)`, what
 `parser.wrap` calls for `--config_path`) and validated. The two tiny ones (`demo_metaworld_tiny`, `pusht_tiny`)
 then run 2 steps of `lerobot-train --config_path=...` on a synthetic dataset with their keys; the Hub+GPU recipes
-(`metaworld_mt_smolvlm2`, `libero_smolvlm2`) are checked for what they need (a Hub VLM with pretrained weights,
+(`metaworld_mt_smolvlm2`, `libero_smolvlm2`, and LIBERO with Qwen2.5-VL-3B, InternVL3.5-2B, PaliGemma 2 3B) are checked for what they need (a Hub VLM with pretrained weights,
 CUDA, bf16) and for the keys of their env matching their dataset's (see configs/README.md).
 """
 
@@ -22,10 +22,18 @@ TINY = {  # config -> (image key, image side, state dim, action dim) of the data
     "demo_metaworld_tiny": ("observation.image", 128, 4, 4),
     "pusht_tiny": ("observation.image", 96, 2, 2),
 }
+LIBERO_KEYS = {"observation.images.image": None, "observation.images.image2": None, "observation.state": 8, "action": 7}
 HUB_GPU = {  # config -> {key: width (None for a camera)} of its Hub dataset (HuggingFaceVLA/libero, lerobot/metaworld_mt50)
-    "libero_smolvlm2": {"observation.images.image": None, "observation.images.image2": None,
-                        "observation.state": 8, "action": 7},
+    "libero_smolvlm2": LIBERO_KEYS,
     "metaworld_mt_smolvlm2": {"observation.image": None, "observation.state": 4, "action": 4},
+    "libero_qwen2_5_vl_3b": LIBERO_KEYS,
+    "libero_internvl3_5_2b": LIBERO_KEYS,
+    "libero_paligemma2_3b": LIBERO_KEYS,
+}
+HUB_VLM = {  # config -> the Hub backbone it fine-tunes (docs/backbones.md)
+    "libero_smolvlm2": SMOLVLM2, "metaworld_mt_smolvlm2": SMOLVLM2,
+    "libero_qwen2_5_vl_3b": "Qwen/Qwen2.5-VL-3B-Instruct", "libero_internvl3_5_2b": "OpenGVLab/InternVL3_5-2B-HF",
+    "libero_paligemma2_3b": "google/paligemma2-3b-pt-224",
 }
 OURS = [*TINY, *HUB_GPU]
 
@@ -53,10 +61,12 @@ def test_our_configs_are_all_present():
 
 
 @pytest.mark.parametrize("name", sorted(HUB_GPU))
-def test_hub_gpu_recipes_name_smolvlm2_cuda_bf16_and_their_env_matches_the_dataset(name):
+def test_hub_gpu_recipes_name_their_vlm_cuda_bf16_and_their_env_matches_the_dataset(name):
     cfg = parse(name)
     policy = cfg.policy
-    assert (policy.vlm_model_name, policy.load_vlm_weights, policy.dtype) == (SMOLVLM2, True, "bfloat16")
+    assert (policy.vlm_model_name, policy.load_vlm_weights, policy.dtype) == (HUB_VLM[name], True, "bfloat16")
+    if "qwen" in name:  # Qwen2.5-VL takes sides that are multiples of 28 (224: 64 tokens per camera)
+        assert policy.image_size is not None and policy.image_size % 28 == 0
     # The file asks for CUDA (the parsed config falls back to the CPU on a machine without one).
     assert json.loads((CONFIGS / f"{name}.json").read_text())["policy"]["device"] == "cuda"
     assert not cfg.dataset.repo_id.startswith("local/") and cfg.dataset.root is None  # comes from the Hub
