@@ -447,3 +447,19 @@ def test_lerobot_train_20_steps_then_the_checkpoint_drives_the_policy(family, fa
     raw = raw_batch(2, cfg.chunk_size)
     chunk = policy.predict_action_chunk(pre({k: v for k, v in raw.items() if k not in ("action", "action_is_pad")}))
     assert chunk.shape == (2, cfg.chunk_size, ACTION_DIM) and torch.isfinite(chunk).all()
+
+
+def test_real_size_table_counts_from_the_published_configs():
+    """benchmarks/backbone_sizes.py: the architectures built on the meta device have the sizes their names say."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import backbone_sizes as bs
+
+    expected = {"Qwen/Qwen2.5-VL-3B-Instruct": (3.7e9, 3.8e9, 64), "HuggingFaceTB/SmolVLM2-500M-Video-Instruct":
+                (0.5e9, 0.52e9, 64), "google/paligemma2-3b-pt-224": (3.0e9, 3.1e9, 256)}
+    for name, (lo, hi, tokens) in expected.items():
+        family, values = bs.MODELS[name]
+        config = bs.build_config(family, values)
+        assert lo < bs.parameters(config) < hi, name
+        assert bs.image_tokens(family, config)[1] == tokens, name
