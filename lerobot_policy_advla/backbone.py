@@ -413,9 +413,10 @@ def build_backbone(name: str, *, load_weights: bool = False, dtype="float32", ti
 
     module, cls_name = _FAMILIES[family]
     adapter = getattr(importlib.import_module(module, __package__), cls_name)
-    torch_dtype = _torch_dtype(dtype)
+    hf_config = AutoConfig.from_pretrained(name)
+    kwargs = {"dtype": _torch_dtype(dtype), **(adapter.load_kwargs(hf_config) if hasattr(adapter, "load_kwargs") else {})}
     if load_weights:
-        vlm = AutoModelForImageTextToText.from_pretrained(name, dtype=torch_dtype)
+        vlm = AutoModelForImageTextToText.from_pretrained(name, **kwargs)
     else:
-        vlm = AutoModelForImageTextToText.from_config(AutoConfig.from_pretrained(name), dtype=torch_dtype)
+        vlm = AutoModelForImageTextToText.from_config(hf_config, **kwargs)
     return adapter.from_vlm(vlm, name) if hasattr(adapter, "from_vlm") else adapter(vlm)

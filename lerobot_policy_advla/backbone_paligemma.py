@@ -32,6 +32,13 @@ class PaliGemmaBackbone(HFBackbone):
     def __init__(self, vlm: nn.Module):
         super().__init__(vlm, native_image_size=int(vlm.config.vision_config.image_size))
 
+    @staticmethod
+    def load_kwargs(hf_config) -> dict:
+        """Gemma 2 soft-caps its attention logits, which only transformers' eager attention applies (SDPA
+        silently skips it): PaliGemma 2 is loaded with eager attention, PaliGemma (Gemma 1) with the default."""
+        text = hf_config.get_text_config()
+        return {"attn_implementation": "eager"} if getattr(text, "attn_logit_softcapping", None) else {}
+
     def vision_modules(self) -> list[nn.Module]:
         return [self.vlm.model.vision_tower]
 
