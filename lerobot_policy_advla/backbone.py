@@ -98,6 +98,7 @@ class VLMBackbone(Protocol):
     hidden_size: int
     vocab_size: int
     native_image_size: int
+    prefix_lm: bool  # image + prompt attend bidirectionally (the masked drafter's joint mask follows it)
     framing: PromptFraming
     lora_target_modules: str
 
@@ -329,10 +330,18 @@ def backbone_family(vlm_model_name: str) -> str:
     return family
 
 
+def _adapter_class(family: str) -> type:
+    import importlib
+
+    module, cls_name = _FAMILIES[family]
+    return getattr(importlib.import_module(module, __package__), cls_name)
+
+
 def prompt_framing(vlm_model_name: str) -> PromptFraming:
-    """The prompt framing of a backbone's family, without building the model (the tokenizer step uses it)."""
+    """The prompt framing of a backbone's family (its adapter's `framing`), without building the model: the
+    tokenizer step uses it."""
     family = backbone_family(vlm_model_name)
-    return PromptFraming(bos=True) if family == "paligemma" else PromptFraming()
+    return PromptFraming() if family == TINY_BACKBONE else _adapter_class(family).framing
 
 
 def tiny_vlm_config(spec, vocab_size: int, special_ids: dict[str, int]):
@@ -404,15 +413,12 @@ def build_backbone(name: str, *, load_weights: bool = False, dtype="float32", ti
     dtype: ``float32`` / ``bfloat16`` (or a torch dtype) of the VLM's parameters.
     tiny: the sizes of the ``tiny`` preset (ignored for any other name; default `TinySpec()`).
     """
-    import importlib
-
     family = backbone_family(name)
     if family == TINY_BACKBONE:
         return _build_tiny(tiny or TinySpec())
     from transformers import AutoConfig, AutoModelForImageTextToText
 
-    module, cls_name = _FAMILIES[family]
-    adapter = getattr(importlib.import_module(module, __package__), cls_name)
+    adapter = _adapter_class(family)
     hf_config = AutoConfig.from_pretrained(name)
     kwargs = {"dtype": _torch_dtype(dtype), **(adapter.load_kwargs(hf_config) if hasattr(adapter, "load_kwargs") else {})}
     if load_weights:

@@ -324,7 +324,7 @@ class ADVLAModel(nn.Module):
         block_ids = torch.where(mdm_mask, torch.full_like(targets, head.mask_id), targets)
         block = head.embed(block_ids).to(embeds.dtype)  # (B, N, D)
         allowed = md.joint_allowed(prefix_mask, act_mask, N)  # (B, 1, P+T+N, P+T+N)
-        if getattr(self.backbone, "prefix_lm", False):  # image + prompt attend each other both ways
+        if self.backbone.prefix_lm:  # image + prompt attend each other both ways (PaliGemma)
             allowed[:, :, :P, :P] |= prefix_mask.bool()[:, None, None, :]
         mask = torch.cat([prefix_mask, act_mask], dim=1)
         pos = self.positions(mask, image_sizes)  # (B, P+T) or (3, B, P+T)

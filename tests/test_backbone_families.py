@@ -29,7 +29,7 @@ from helpers import ACTION_DIM, raw_batch, tiny_config
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
-from lerobot_policy_advla.backbone import UnsupportedBackboneError, build_backbone
+from lerobot_policy_advla.backbone import UnsupportedBackboneError, VLMBackbone, build_backbone
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
 FAMILIES = ("qwen2_5_vl", "paligemma", "internvl")
@@ -314,6 +314,7 @@ def test_prompt_framing_and_lora_targets(family, family_dirs):
     cfg = _config(family_dirs[family], family)
     policy = ADVLAPolicy(cfg)
     bb = policy.model.backbone
+    assert isinstance(bb, VLMBackbone) and bb.family == family
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     batch = pre(raw_batch(2, cfg.chunk_size))
     real = batch[OBS_LANGUAGE_TOKENS][0][batch[OBS_LANGUAGE_ATTENTION_MASK][0]]
