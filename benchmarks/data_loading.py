@@ -1,0 +1,268 @@
+"""Training-data throughput (samples/s through lerobot-train's DataLoader) of one dataset stored three ways.
+
+    python benchmarks/data_loading.py --root <image-stored LeRobotDataset>      # e.g. one advla-demo recorded
+    python benchmarks/data_loading.py --record-episodes 6                       # record one first (MetaWorld)
+
+Variants, all in the same run on the same frames:
+
+- ``image``: the dataset as recorded with cameras as `image` (PNG in the parquet files), LeRobot's `LeRobotDataset`.
+- ``image + column query``: the same files through `lerobot_policy_advla.column_query.ColumnQueryLeRobotDataset`
+  (what ``ADVLA_COLUMN_QUERY=1`` makes lerobot-train build): future frames read only the queried columns.
+- ``video``: a copy converted by LeRobot's own tool (`lerobot-edit-dataset --operation.type
+  convert_image_to_video`, its default encoder: AV1, g=2, crf 30), read with LeRobot's `LeRobotDataset`
+  (`--video-backend`, default pyav: torchcodec needs system FFmpeg).
+
+Each is built the way lerobot-train builds its training set (`resolve_delta_timestamps` of an `ADVLAConfig` with
+`--chunk-size` (advla-demo: 20), `return_uint8=True`) and read through lerobot-train's `DataLoader` arguments
+(shuffled, `--batch-size`, `--num-workers`; advla-demo: 8 and 0). A timed call pulls `--batches` batches from the
+variant's own running iterator; calls are interleaved (common.interleaved_timings), samples/s = batch * batches /
+median call time. On a shared machine the absolute times are upper bounds; the ratios are the result.
+
+`png_decodes_per_sample` counts LeRobot's PIL-to-tensor conversions (`io_utils.pil_to_chw_tensor`) over one
+untimed pass of 16 samples: 1 + chunk_size per camera for stock image datasets, 1 with the column query, 0 for
+video (decoded from the MP4 instead). The script also checks that the three variants return the same keys and,
+for the two image variants, identical tensors on those samples (video differs by its lossy encoding:
+`video_pixel_error` is the largest |video - image| frame difference, in 1/255 units; with `return_uint8` LeRobot
+returns video frames as uint8 and PNG images as float in [0, 1], and lerobot-train divides uint8 by 255).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+
+logger = logging.getLogger("data_loading")
+VARIANTS = ("image", "image + column query", "video")
+
+
+def record(root: Path, episodes: int, image_size: int) -> Path:
+    from lerobot_policy_advla.demo.metaworld_data import record_metaworld_dataset
+
+    record_metaworld_dataset("button-press-topdown-v3", root, n_episodes=episodes, image_size=image_size,
+                             progress=False)
+    return root
+
+
+def convert_to_video(image_root: Path, video_root: Path, repo_id: str) -> float:
+    """LeRobot's own conversion (what docs/data.md tells users to run); returns its wall time in seconds."""
+    bin_dir = Path(sys.executable).parent
+    cmd = [str(bin_dir / "lerobot-edit-dataset"), "--repo_id", repo_id, "--root", str(image_root),
+           "--new_root", str(video_root), "--operation.type", "convert_image_to_video", "--operation.num_workers", "1"]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"lerobot-edit-dataset failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    return time.perf_counter() - t0
+
+
+def build(variant: str, root: Path, repo_id: str, chunk_size: int, video_backend: str):
+    """The dataset lerobot-train would build for an ADVLA policy with `chunk_size` (its factory's arguments)."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_advla import ADVLAConfig
+    from lerobot_policy_advla.column_query import ColumnQueryLeRobotDataset
+
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    delta_timestamps = resolve_delta_timestamps(ADVLAConfig(chunk_size=chunk_size, n_action_steps=chunk_size), meta)
+    cls = ColumnQueryLeRobotDataset if variant == "image + column query" else LeRobotDataset
+    return cls(repo_id, root=root, delta_timestamps=delta_timestamps, return_uint8=True, video_backend=video_backend)
+
+
+def loader(dataset, batch_size: int, num_workers: int, seed: int):
+    """lerobot-train's DataLoader (scripts/lerobot_train.py) for a dataset without language columns, on CPU."""
+    return torch.utils.data.DataLoader(
+        dataset, num_workers=num_workers, batch_size=batch_size, shuffle=True, pin_memory=False, drop_last=False,
+        generator=torch.Generator().manual_seed(seed),
+        prefetch_factor=2 if num_workers > 0 else None, persistent_workers=num_workers > 0,
+    )
+
+
+def batch_puller(dl, n_batches: int):
+    """A closure that pulls `n_batches` batches from `dl`, restarting the epoch when it runs out."""
+    state = {"it": iter(dl)}
+
+    def pull():
+        for _ in range(n_batches):
+            try:
+                next(state["it"])
+            except StopIteration:
+                state["it"] = iter(dl)
+                next(state["it"])
+
+    return pull
+
+
+def png_decodes_per_sample(dataset, indices: list[int]) -> float:
+    from lerobot.datasets import io_utils
+
+    original = io_utils.pil_to_chw_tensor
+    calls = [0]
+
+    def counting(img):
+        calls[0] += 1
+        return original(img)
+
+    io_utils.pil_to_chw_tensor = counting
+    try:
+        for i in indices:
+            dataset[i]
+    finally:
+        io_utils.pil_to_chw_tensor = original
+    return calls[0] / len(indices)
+
+
+def check_items(datasets: dict, indices: list[int]) -> dict:
+    """Same keys everywhere; the two image variants equal tensor for tensor; the video's largest pixel error."""
+    image_keys = datasets["image"].meta.camera_keys
+    identical, same_keys, pixel_error, abs_sum, count = True, True, 0.0, 0.0, 0
+    for i in indices:
+        items = {name: ds[i] for name, ds in datasets.items()}
+        ref = items["image"]
+        same_keys &= all(set(item) == set(ref) for item in items.values())
+        other = items["image + column query"]
+        identical &= all(torch.equal(ref[k], other[k]) if isinstance(ref[k], torch.Tensor) else ref[k] == other[k]
+                         for k in ref)
+        for k in image_keys:  # return_uint8: video frames come as uint8, PNG images as float in [0, 1]
+            video = items["video"][k].float() / (255.0 if items["video"][k].dtype == torch.uint8 else 1.0)
+            diff = (video - ref[k].float()).abs() * 255
+            pixel_error, abs_sum, count = max(pixel_error, float(diff.max())), abs_sum + float(diff.sum()), count + diff.numel()
+    return {"same_keys": same_keys, "column_query_identical": identical, "video_pixel_error": pixel_error,
+            "video_pixel_mean_abs_error": abs_sum / max(count, 1),
+            "samples_checked": len(indices)}
+
+
+def run(args) -> dict:
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory(prefix="advla_data_loading_") as tmp:
+        tmp = Path(tmp)
+        record_s = None
+        if args.root is None:
+            t0 = time.perf_counter()
+            args.root = record(tmp / "image", args.record_episodes, args.image_size)
+            record_s = time.perf_counter() - t0
+        repo_id = args.repo_id or "local/dataset"  # a local root needs a repo_id, but reads nothing from it
+        if LeRobotDatasetMetadata(repo_id, root=args.root).video_keys:
+            raise SystemExit(f"{args.root} stores its cameras as video already; pass an image-stored dataset.")
+        video_root = args.video_root or tmp / "video"
+        convert_s = None
+        if args.video_root is None:
+            convert_s = convert_to_video(args.root, video_root, repo_id)
+        roots = {"image": args.root, "image + column query": args.root, "video": video_root}
+        datasets = {v: build(v, roots[v], repo_id, args.chunk_size, args.video_backend) for v in VARIANTS}
+        n = len(datasets["image"])
+        sample = [int(i) for i in torch.linspace(0, n - 1, 16).round().long()]  # episode ends included (padding)
+        checks = check_items(datasets, sample)
+        decodes = {v: png_decodes_per_sample(ds, sample) for v, ds in datasets.items()}
+        load = common.wait_for_quiet(args.max_load, args.wait_quiet)
+        info = common.machine_info("cpu")
+        pulls = {v: batch_puller(loader(ds, args.batch_size, args.num_workers, args.seed), args.batches)
+                 for v, ds in datasets.items()}
+        info["load_avg_1min_before_timing"] = common.load_average()
+        t0 = time.perf_counter()
+        timings = common.interleaved_timings(pulls, reps=args.reps, warmup=args.warmup, device=torch.device("cpu"))
+        timing_s = time.perf_counter() - t0
+        frames = n
+    info["load_avg_1min_wait"] = load
+    common.finish_machine_info(info)
+    samples_per_call = args.batch_size * args.batches
+    rows = {}
+    for name, secs in timings.items():
+        summary = common.summarize(secs)
+        rows[name] = {"call": summary, "samples_per_s": samples_per_call / (summary["median_ms"] / 1e3),
+                      "ms_per_sample": summary["median_ms"] / samples_per_call,
+                      "png_decodes_per_sample": decodes[name]}
+    base = rows["image"]["samples_per_s"]
+    ratios = {f"{name} / image": rows[name]["samples_per_s"] / base for name in VARIANTS[1:]}
+    return {
+        "benchmark": "data_loading",
+        "command": " ".join(["python", *sys.argv]),
+        "machine": info,
+        "setup": {"root": str(roots["image"]), "frames": frames, "repo_id": repo_id, "chunk_size": args.chunk_size,
+                  "batch_size": args.batch_size, "num_workers": args.num_workers, "batches_per_call": args.batches,
+                  "reps": args.reps, "warmup": args.warmup, "video_backend": args.video_backend,
+                  "record_s": record_s, "convert_to_video_s": convert_s},
+        "rows": rows,
+        "ratios": ratios,
+        "checks": checks,
+        "timing_s": timing_s,
+    }
+
+
+def render_markdown(result: dict) -> str:
+    s, c = result["setup"], result["checks"]
+    header = ["variant", "samples/s", "ms/sample", "call median ms", "call p90 ms", "PNG decodes/sample", "vs image"]
+    ratios = {"image": 1.0, **{k.split(" / ")[0]: v for k, v in result["ratios"].items()}}
+    table = [[n, r["samples_per_s"], r["ms_per_sample"], r["call"]["median_ms"], r["call"]["p90_ms"],
+              r["png_decodes_per_sample"], ratios[n]] for n, r in result["rows"].items()]
+    return "\n".join([
+        f"# Data loading: {s['frames']} frames, chunk {s['chunk_size']}, batch {s['batch_size']}, "
+        f"{s['num_workers']} workers",
+        "",
+        f"Command: `{result['command']}`",
+        "",
+        f"Machine: {common.machine_line(result['machine'])}; load before timing "
+        f"{result['machine']['load_avg_1min_before_timing']}.",
+        "",
+        f"lerobot-train's dataset and DataLoader arguments; {s['reps']} interleaved calls of {s['batches_per_call']} "
+        f"batches per variant after {s['warmup']} warm-up calls; video: LeRobot's `convert_image_to_video` "
+        f"defaults, decoded with {s['video_backend']}.",
+        "",
+        common.markdown_table(header, table),
+        "",
+        f"Checks on {c['samples_checked']} samples (episode ends included): same keys {c['same_keys']}; column query "
+        f"identical to stock {c['column_query_identical']}; video vs image largest pixel error "
+        f"{c['video_pixel_error']:.0f}/255, mean {c['video_pixel_mean_abs_error']:.2f}/255 (lossy encoding).",
+        "",
+    ])
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, help="an image-stored LeRobotDataset (default: record one)")
+    p.add_argument("--repo-id", help="its repo_id (only a name for a local root)")
+    p.add_argument("--video-root", type=Path, help="an existing video copy of --root (default: convert one)")
+    p.add_argument("--record-episodes", type=int, default=6)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--chunk-size", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--num-workers", type=int, default=0)
+    p.add_argument("--batches", type=int, default=5, help="batches per timed call")
+    p.add_argument("--video-backend", default="pyav")
+    p.add_argument("--reps", type=int, default=15)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--max-load", type=float, default=None)
+    p.add_argument("--wait-quiet", type=float, default=0.0)
+    p.add_argument("--out", type=Path)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    args = parse_args(argv)
+    result = run(args)
+    out = args.out or common.RESULTS_DIR / "data_loading_cpu"
+    common.write_outputs(out, result, render_markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
