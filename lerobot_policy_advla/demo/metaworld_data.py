@@ -1,12 +1,16 @@
 """Record scripted MetaWorld demonstrations into a local LeRobotDataset, in lerobot-eval's conventions.
 
-A policy trained on these frames sees, at eval time, exactly what it saw in training:
+A policy trained on these frames sees, at eval time, what it saw in training (exactly, up to the video encoding):
 
 - ``observation.image``: lerobot's own ``MetaworldEnv`` render path (``corner2`` camera with lerobot's camera tweak,
   metaworld's ``env.render()`` at default quality, flipped on both axes), then lerobot's ``preprocess_observation``
-  (uint8 HWC -> float32 CHW in [0, 1]), then :func:`resize_image` to ``image_size`` (bilinear, antialias). Stored as
-  uint8 (``image`` dtype, PNG) by rounding, so a loaded frame is within 0.5/255 of the eval frame put through the same
-  resize. At eval the policy must apply :func:`resize_image` to the 480 px frame itself.
+  (uint8 HWC -> float32 CHW in [0, 1]), then :func:`resize_image` to ``image_size`` (bilinear, antialias), rounded
+  to uint8. At eval the policy must apply :func:`resize_image` to the 480 px frame itself. Stored as ``video`` by
+  default (LeRobot's default: MP4, AV1, g=2, crf 30): lossy, a loaded frame is ~3/255 from the eval frame on
+  average (4% of pixels by more than 10/255, at 128 px), and lerobot-train reads it ~3x faster than PNG images
+  (benchmarks/data_loading.py; LeRobot 0.6.1 decodes every camera image of all chunk rows of an image dataset).
+  ``use_videos=False`` stores PNG images (``image`` dtype) instead: exact, within 0.5/255 of the eval frame (the
+  rounding); read them fast with ``ADVLA_COLUMN_QUERY=1`` (``lerobot_policy_advla/column_query.py``).
 - ``observation.state``: the 4-D ``agent_pos`` (``raw_obs[:4]``: hand xyz, gripper opening), float32.
 - ``action``: the scripted expert's action clipped to the action space [-1, 1]. This is also what is executed, and it
   moves the robot exactly as the unclipped action would (metaworld clips xyz to [-1, 1] and MuJoCo clamps the gripper
@@ -27,8 +31,8 @@ succeeds, so the frames after success would come from a new, random scene. The r
 (``MetaworldEnv._env``) and renders through ``MetaworldEnv._format_raw_obs``, the same call ``reset``/``step`` make.
 
 Speed on the 2-core dev box, idle: ~96 ms a recorded frame (render 82 ms at 480 px, preprocess + resize 1 ms, PNG
-write ~6 ms), i.e. ~7.3 s an episode of button-press-topdown-v3 (~75 frames) and ~6 min for 50 episodes. Rendering
-dominates (default quality: 4096 px shadow map, 4x MSAA). Eval renders the same way, so the fast render flags must not
+write ~6 ms; writing video took about half the PNG time, under load), i.e. ~7.3 s an episode of
+button-press-topdown-v3 (~75 frames) and ~6 min for 50 episodes. Rendering dominates (default quality: 4096 px shadow map, 4x MSAA). Eval renders the same way, so the fast render flags must not
 be used here. llvmpipe's thread count (LP_NUM_THREADS) does not change the pixels.
 """
 
@@ -92,7 +96,7 @@ def to_uint8_hwc(image: torch.Tensor) -> np.ndarray:
     return (image * 255).round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).numpy()
 
 
-def dataset_features(image_size: int, use_videos: bool = False) -> dict[str, dict]:
+def dataset_features(image_size: int, use_videos: bool = True) -> dict[str, dict]:
     """The LeRobotDataset feature spec: the keys and shapes `lerobot-eval --env.type=metaworld` gives a policy."""
     return {
         IMAGE_KEY: {
@@ -195,13 +199,14 @@ def record_metaworld_dataset(
     max_steps: int = 500,
     repo_id: str | None = None,
     progress: bool = True,
-    use_videos: bool = False,
+    use_videos: bool = True,
 ) -> RecordSummary:
     """Record `n_episodes` successful scripted-expert episodes of `task` into a new LeRobotDataset at `root`.
 
     `root` must not exist; if anything fails (or is interrupted) the half-written dataset is removed. `max_steps`
     (at most 500, the env's limit) bounds the expert's steps to success; seeds that do not succeed are skipped.
-    `fps` is only the dataset's timestamp rate (80 = MetaworldEnv's render_fps). See the module docstring.
+    `fps` is only the dataset's timestamp rate (80 = MetaworldEnv's render_fps). `use_videos`: cameras as MP4
+    video (default, LeRobot's) or PNG images (exact pixels). See the module docstring.
     `meta/advla_recording.json` holds the summary itself (`record_metaworld_multitask` for several tasks).
     """
     start = time.perf_counter()
@@ -259,7 +264,7 @@ def record_metaworld_multitask(
     max_steps: int = 500,
     repo_id: str | None = None,
     progress: bool = True,
-    use_videos: bool = False,
+    use_videos: bool = True,
 ) -> list[RecordSummary]:
     """`n_episodes` expert episodes of each of `tasks`, one task after the other, into one new LeRobotDataset.
 
@@ -411,13 +416,17 @@ def eval_env_observations(
     }
 
 
-def frame_match_error(dataset: LeRobotDataset, episode_index: int = 0, n_frames: int = 1) -> float:
-    """Largest |stored - eval| pixel difference, in units of 1/255, over an episode's first `n_frames` frames.
+def frame_match_error(dataset: LeRobotDataset, episode_index: int = 0, n_frames: int = 1, reduce: str = "max") -> float:
+    """Largest (`reduce="max"`) or mean (`"mean"`) |stored - eval| pixel difference, in units of 1/255, over an
+    episode's first `n_frames` frames.
 
     `dataset` is one this module recorded (task and seeds come from its `meta/advla_recording.json`); the eval
-    frames come from :func:`eval_env_observations` driven by the stored actions. Rounding to uint8 alone gives up to
-    0.5; a render, camera or flip mismatch gives tens.
+    frames come from :func:`eval_env_observations` driven by the stored actions. For an image-stored dataset
+    rounding to uint8 alone gives up to 0.5; a render, camera or flip mismatch gives tens. Video encoding alone
+    gives tens at a few pixels and ~3 on average (compare the mean there).
     """
+    if reduce not in ("max", "mean"):
+        raise ValueError(f"reduce must be 'max' or 'mean'. Got {reduce!r}.")
     recording = json.loads((Path(dataset.root) / SUMMARY_FILE).read_text())
     start = int(dataset.meta.episodes["dataset_from_index"][episode_index])
     items = [dataset[start + i] for i in range(n_frames)]
@@ -425,4 +434,5 @@ def frame_match_error(dataset: LeRobotDataset, episode_index: int = 0, n_frames:
     actions = torch.stack([item[ACTION_KEY] for item in items[:-1]]) if n_frames > 1 else np.zeros((0, 4))
     seed = recording["seeds"][episode_index]
     expected = eval_env_observations(recording["task"], seed, actions, stored.shape[-1])[IMAGE_KEY]
-    return float((stored - expected).abs().max() * 255)
+    diff = (stored - expected).abs() * 255
+    return float(diff.max() if reduce == "max" else diff.mean())
