@@ -37,6 +37,7 @@ def recorded(tmp_path_factory):
         image_size=IMAGE_SIZE,
         frames_after_success=2,
         progress=False,
+        use_videos=False,  # PNG images: the exact-pixel path (the video default is tested below)
     )
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -155,3 +156,37 @@ def test_multitask_recording_keeps_each_task_contiguous_with_its_own_instruction
     with pytest.raises(ValueError, match="distinct"):
         md.record_metaworld_multitask([TASK, TASK], tmp_path / "dup", n_episodes=1, progress=False)
     assert not (tmp_path / "dup").exists()
+
+
+def test_default_recording_is_video_close_to_the_eval_frames(tmp_path):
+    """The default (LeRobot's): cameras as MP4 video, with stats lerobot-train needs; lossy, ~3/255 on average."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    summary = md.record_metaworld_dataset(TASK, tmp_path / "vid", n_episodes=1, seed_start=22, max_steps=30,
+                                          image_size=IMAGE_SIZE, frames_after_success=2, progress=False)
+    ds = LeRobotDataset(summary.repo_id, root=tmp_path / "vid", video_backend="pyav")
+    assert ds.features[md.IMAGE_KEY]["dtype"] == "video" and ds.meta.video_keys == [md.IMAGE_KEY]
+    assert md.IMAGE_KEY in ds.meta.stats
+    assert ds[0][md.IMAGE_KEY].shape == (3, IMAGE_SIZE, IMAGE_SIZE)
+    assert 0.5 < md.frame_match_error(ds, 0, n_frames=3, reduce="mean") <= 6.0  # measured ~3; a wrong frame: tens
+
+
+def test_video_convert_keeps_what_lerobot_train_needs(recorded, tmp_path):
+    """LeRobot's convert_image_to_video drops the camera stats (lerobot-train then raises KeyError); ours restores
+    them and the recording summary; the numbers are the same, the frames close."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_advla.video_convert import convert_to_video
+
+    summary, image_ds = recorded
+    out = convert_to_video(Path(summary.root), tmp_path / "video")
+    ds = LeRobotDataset("local/dataset", root=out, video_backend="pyav")
+    assert ds.features[md.IMAGE_KEY]["dtype"] == "video" and ds.num_frames == image_ds.num_frames
+    for stat in ("mean", "std", "min", "max"):
+        assert np.array_equal(ds.meta.stats[md.IMAGE_KEY][stat], image_ds.meta.stats[md.IMAGE_KEY][stat])
+    assert json.loads((out / md.SUMMARY_FILE).read_text()) == json.loads((Path(summary.root) / md.SUMMARY_FILE).read_text())
+    for i in (0, len(ds) - 1):
+        assert torch.equal(ds[i][md.ACTION_KEY], image_ds[i][md.ACTION_KEY])
+        assert (ds[i][md.IMAGE_KEY] - image_ds[i][md.IMAGE_KEY]).abs().mean() * 255 <= 6.0
+    with pytest.raises(FileExistsError):
+        convert_to_video(Path(summary.root), out)
