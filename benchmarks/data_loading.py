@@ -8,15 +8,21 @@ Variants, all in the same run on the same frames:
 - ``image``: the dataset as recorded with cameras as `image` (PNG in the parquet files), LeRobot's `LeRobotDataset`.
 - ``image + column query``: the same files through `lerobot_policy_advla.column_query.ColumnQueryLeRobotDataset`
   (what ``ADVLA_COLUMN_QUERY=1`` makes lerobot-train build): future frames read only the queried columns.
-- ``video``: a copy converted by LeRobot's own tool (`lerobot-edit-dataset --operation.type
-  convert_image_to_video`, its default encoder: AV1, g=2, crf 30), read with LeRobot's `LeRobotDataset`
-  (`--video-backend`, default pyav: torchcodec needs system FFmpeg).
+- ``video``: a copy converted by `python -m lerobot_policy_advla.video_convert` (LeRobot's own
+  `convert_image_to_video_dataset` with its default encoder: AV1, g=2, crf 30, plus the camera stats it drops),
+  read with LeRobot's `LeRobotDataset` (`--video-backend`, default pyav: torchcodec needs system FFmpeg).
 
 Each is built the way lerobot-train builds its training set (`resolve_delta_timestamps` of an `ADVLAConfig` with
 `--chunk-size` (advla-demo: 20), `return_uint8=True`) and read through lerobot-train's `DataLoader` arguments
 (shuffled, `--batch-size`, `--num-workers`; advla-demo: 8 and 0). A timed call pulls `--batches` batches from the
 variant's own running iterator; calls are interleaved (common.interleaved_timings), samples/s = batch * batches /
 median call time. On a shared machine the absolute times are upper bounds; the ratios are the result.
+
+`--train-steps N` also times advla-demo's own `lerobot-train` command (demo/cli.py `train_command`: tiny backbone,
+chunk 20, batch 8, 0 workers) for N steps on each variant (`ADVLA_COLUMN_QUERY=1` for the column query), in
+`--train-rounds` interleaved rounds, and reads lerobot-train's own `data_s` / `updt_s` (means over each
+`--log_freq` interval; the first interval, warm-up, is dropped): steps/s = 1 / (data_s + updt_s), medians over
+intervals. It also checks the logged losses: equal for the two image variants.
 
 `png_decodes_per_sample` counts LeRobot's PIL-to-tensor conversions (`io_utils.pil_to_chw_tensor`) over one
 untimed pass of 16 samples: 1 + chunk_size per camera for stock image datasets, 1 with the column query, 0 for
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -56,15 +63,66 @@ def record(root: Path, episodes: int, image_size: int) -> Path:
 
 
 def convert_to_video(image_root: Path, video_root: Path, repo_id: str) -> float:
-    """LeRobot's own conversion (what docs/data.md tells users to run); returns its wall time in seconds."""
-    bin_dir = Path(sys.executable).parent
-    cmd = [str(bin_dir / "lerobot-edit-dataset"), "--repo_id", repo_id, "--root", str(image_root),
-           "--new_root", str(video_root), "--operation.type", "convert_image_to_video", "--operation.num_workers", "1"]
+    """`lerobot_policy_advla.video_convert` (LeRobot's conversion + the camera stats it drops); wall seconds."""
+    from lerobot_policy_advla.video_convert import convert_to_video as convert
+
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    if proc.returncode != 0:
-        raise RuntimeError(f"lerobot-edit-dataset failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    convert(image_root, video_root, repo_id=repo_id)
     return time.perf_counter() - t0
+
+
+TRAIN_LOG_FREQ = 10
+_LOG_FIELD = re.compile(r"\b(loss|updt_s|data_s):([0-9.]+)")
+
+
+def train_once(variant: str, root: Path, repo_id: str, steps: int, out: Path) -> list[dict[str, float]]:
+    """advla-demo's lerobot-train command on `root` for `steps` steps; lerobot-train's log rows (loss, updt_s,
+    data_s), one per TRAIN_LOG_FREQ steps."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from lerobot_policy_advla.demo.cli import DemoPlan, train_command
+
+    plan = DemoPlan(steps=steps)
+    episodes = list(range(LeRobotDatasetMetadata(repo_id, root=root).total_episodes))
+    cmd = [c for c in train_command(plan, root, repo_id, out, episodes=episodes) if not c.startswith("--log_freq")]
+    cmd += [f"--log_freq={TRAIN_LOG_FREQ}", "--save_checkpoint=false"]
+    env = {k: v for k, v in os.environ.items() if k != "ADVLA_COLUMN_QUERY"}
+    env["TOKENIZERS_PARALLELISM"] = "false"
+    if variant == "image + column query":
+        env["ADVLA_COLUMN_QUERY"] = "1"
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"lerobot-train ({variant}) failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    rows = []
+    for line in (proc.stdout + proc.stderr).splitlines():
+        fields = dict(_LOG_FIELD.findall(line))
+        if {"loss", "updt_s", "data_s"} <= set(fields):
+            rows.append({k: float(v) for k, v in fields.items()})
+    return rows
+
+
+def train_throughput(roots: dict[str, Path], repo_id: str, steps: int, rounds: int, tmp: Path) -> dict:
+    """Interleaved lerobot-train runs of every variant; steps/s from lerobot-train's own data_s and updt_s."""
+    import numpy as np
+
+    logs: dict[str, list[list[dict]]] = {v: [] for v in VARIANTS}
+    order = np.random.default_rng(0)
+    for r in range(rounds):
+        for i in order.permutation(len(VARIANTS)):
+            v = VARIANTS[i]
+            logs[v].append(train_once(v, roots[v], repo_id, steps, tmp / f"train_{r}_{i}"))
+    rows = {}
+    for v, runs in logs.items():
+        timed = [row for run in runs for row in run[1:]]  # drop each run's first interval (warm-up)
+        data_s = float(np.median([row["data_s"] for row in timed]))
+        step_s = float(np.median([row["data_s"] + row["updt_s"] for row in timed]))
+        rows[v] = {"steps_per_s": 1 / step_s, "step_s_median": step_s, "data_s_median": data_s,
+                   "updt_s_median": float(np.median([row["updt_s"] for row in timed])), "intervals": len(timed),
+                   "losses": [row["loss"] for row in runs[0]]}
+    base = rows["image"]["steps_per_s"]
+    return {"steps": steps, "rounds": rounds, "log_freq": TRAIN_LOG_FREQ, "rows": rows,
+            "ratios": {f"{v} / image": rows[v]["steps_per_s"] / base for v in VARIANTS[1:]},
+            "column_query_losses_equal": rows["image"]["losses"] == rows["image + column query"]["losses"]}
 
 
 def build(variant: str, root: Path, repo_id: str, chunk_size: int, video_backend: str):
@@ -179,6 +237,7 @@ def run(args) -> dict:
         timings = common.interleaved_timings(pulls, reps=args.reps, warmup=args.warmup, device=torch.device("cpu"))
         timing_s = time.perf_counter() - t0
         frames = n
+        training = train_throughput(roots, repo_id, args.train_steps, args.train_rounds, tmp) if args.train_steps else None
     info["load_avg_1min_wait"] = load
     common.finish_machine_info(info)
     samples_per_call = args.batch_size * args.batches
@@ -202,6 +261,7 @@ def run(args) -> dict:
         "ratios": ratios,
         "checks": checks,
         "timing_s": timing_s,
+        "training": training,
     }
 
 
@@ -222,7 +282,7 @@ def render_markdown(result: dict) -> str:
         "",
         f"lerobot-train's dataset and DataLoader arguments; {s['reps']} interleaved calls of {s['batches_per_call']} "
         f"batches per variant after {s['warmup']} warm-up calls; video: LeRobot's `convert_image_to_video` "
-        f"defaults, decoded with {s['video_backend']}.",
+        f"defaults (lerobot_policy_advla.video_convert), decoded with {s['video_backend']}.",
         "",
         common.markdown_table(header, table),
         "",
@@ -230,7 +290,27 @@ def render_markdown(result: dict) -> str:
         f"identical to stock {c['column_query_identical']}; video vs image largest pixel error "
         f"{c['video_pixel_error']:.0f}/255, mean {c['video_pixel_mean_abs_error']:.2f}/255 (lossy encoding).",
         "",
+        *render_training(result["training"]),
     ])
+
+
+def render_training(t: dict | None) -> list[str]:
+    if t is None:
+        return []
+    ratios = {"image": 1.0, **{k.split(" / ")[0]: v for k, v in t["ratios"].items()}}
+    header = ["variant", "steps/s", "step s", "data_s", "updt_s", "vs image"]
+    table = [[n, r["steps_per_s"], r["step_s_median"], r["data_s_median"], r["updt_s_median"], ratios[n]]
+             for n, r in t["rows"].items()]
+    return [
+        f"## advla-demo's lerobot-train: {t['rounds']} interleaved round(s) of {t['steps']} steps per variant",
+        "",
+        f"Medians over lerobot-train's {t['log_freq']}-step log intervals (first interval of each run dropped).",
+        "",
+        common.markdown_table(header, table),
+        "",
+        f"Column query logs the same losses as stock: {t['column_query_losses_equal']}.",
+        "",
+    ]
 
 
 def parse_args(argv=None):
@@ -248,6 +328,8 @@ def parse_args(argv=None):
     p.add_argument("--reps", type=int, default=15)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-steps", type=int, default=0, help="also time advla-demo's lerobot-train (0: skip)")
+    p.add_argument("--train-rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--max-load", type=float, default=None)
     p.add_argument("--wait-quiet", type=float, default=0.0)
