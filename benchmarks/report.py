@@ -3,7 +3,7 @@
     python benchmarks/report.py            # rewrites the text between the RESULTS markers, nothing else
 
 The tables in the README are then exactly what the scripts printed (each file carries its command and machine).
-Order: latency, training throughput, verifier ablations, simulation; within a kind, by file name.
+Order: latency, training throughput, data loading, verifier ablations, simulation; within a kind, by file name.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 BEGIN, END = "<!-- RESULTS:BEGIN (written by benchmarks/report.py) -->", "<!-- RESULTS:END -->"
-ORDER = ("latency", "train_throughput", "verification_sweep", "verifier", "sim_success")
+ORDER = ("latency", "train_throughput", "data_loading", "verification_sweep", "verifier", "sim_success")
 
 
 def collect(results: Path) -> list[Path]:

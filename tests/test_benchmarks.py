@@ -242,6 +242,48 @@ def test_train_throughput_smoke(smolvlm_tokenizer_json, tmp_path):
     assert t["value"] == pytest.approx(res["rows"]["advla"]["samples_per_s"] / res["rows"]["smolvla"]["samples_per_s"])
 
 
+# ---- data loading --------------------------------------------------------------------------------------------
+
+
+def _image_dataset(root: Path, episodes: int = 2, length: int = 10) -> Path:
+    """One 64 px camera stored as PNG images (the smallest size the default AV1 video encoder takes), 4-D state
+    and action."""
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {"observation.image": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+                "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+                "action": {"dtype": "float32", "shape": (4,), "names": None}}
+    ds = LeRobotDataset.create(repo_id="local/dl", fps=10, root=root, features=features, use_videos=False)
+    rng = np.random.default_rng(0)
+    for _ in range(episodes):
+        for _ in range(length):
+            ds.add_frame({"observation.image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+                          "observation.state": rng.uniform(-1, 1, 4).astype(np.float32),
+                          "action": rng.uniform(-1, 1, 4).astype(np.float32), "task": "press the button"})
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def test_data_loading_smoke(tmp_path):
+    import data_loading
+
+    root = _image_dataset(tmp_path / "ds")
+    stem = tmp_path / "dl"
+    data_loading.main(["--root", str(root), "--reps", "1", "--warmup", "0", "--batches", "1", "--batch-size", "2",
+                       "--chunk-size", "4", "--out", str(stem)])
+    res = _read(stem)
+    _check_machine(res["machine"])
+    rows, checks = res["rows"], res["checks"]
+    assert set(rows) == set(data_loading.VARIANTS) and res["training"] is None
+    assert checks["same_keys"] and checks["column_query_identical"]
+    # stock LeRobot 0.6.1: the current frame + the 4 action rows, read whole; column query: 1; video: no PNG
+    assert [rows[v]["png_decodes_per_sample"] for v in data_loading.VARIANTS] == [5, 1, 0]
+    for name, ratio in res["ratios"].items():
+        assert ratio == pytest.approx(rows[name.split(" / ")[0]]["samples_per_s"] / rows["image"]["samples_per_s"])
+
+
 # ---- verifier ablations --------------------------------------------------------------------------------------
 
 
