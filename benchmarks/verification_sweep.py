@@ -87,7 +87,8 @@ def stage_record(out: Path) -> None:
         print(f"record: {root} exists, kept")
         return
     t0 = time.perf_counter()
-    summaries = record_metaworld_multitask(list(TASKS), root, n_episodes=EPISODES, repo_id=REPO_ID)
+    # PNG images, as in the recorded results (the recorder's default is now video: lossy frames, other numbers)
+    summaries = record_metaworld_multitask(list(TASKS), root, n_episodes=EPISODES, repo_id=REPO_ID, use_videos=False)
     print(f"record: {sum(s.frames for s in summaries)} frames in {time.perf_counter() - t0:.0f} s")
 
 
