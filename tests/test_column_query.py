@@ -81,6 +81,16 @@ def test_items_equal_stock_lerobot(image_dataset, episodes, return_uint8):
     assert any(stock[i]["observation.state_is_pad"].any() for i in range(len(stock)))
 
 
+def test_dataloader_workers_give_the_stock_batches(image_dataset):
+    """lerobot-train's default loads in worker processes (`--num_workers=4`): same batches as stock LeRobot."""
+    def batches(cls):
+        dl = torch.utils.data.DataLoader(load(cls, image_dataset, return_uint8=True), batch_size=4, num_workers=2)
+        return list(dl)
+
+    for stock, ours in zip(batches(LeRobotDataset), batches(ColumnQueryLeRobotDataset), strict=True):
+        assert_items_equal(stock, ours, "batch")
+
+
 def expected_action_chunk(index: int) -> tuple[list[float], list[bool]]:
     """The frame indices a chunk at global frame `index` must hold (clamped into its episode) and its padding."""
     ends = np.cumsum(EPISODE_LENGTHS)
