@@ -42,6 +42,10 @@ _FALSE = {"", "0", "false", "no", "off"}
 class ColumnQueryReader(DatasetReader):
     """LeRobot's `DatasetReader`, except that delta-timestamp queries read only the queried key's column."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._column_views: dict[str, tuple] = {}  # key -> (the HF dataset it was made from, its one-column view)
+
     def _query_hf_dataset(self, query_indices: dict[str, list[int]]) -> dict[str, torch.Tensor]:
         """{key: (len(indices), ...) tensor} for every non-video key of `query_indices` (absolute frame indices)."""
         to_relative = self._absolute_to_relative_idx
@@ -55,11 +59,10 @@ class ColumnQueryReader(DatasetReader):
 
     def _column_view(self, key: str):
         """`hf_dataset.select_columns([key])`, cached per loaded HF dataset (it is rebuilt if the dataset reloads)."""
-        cache = self.__dict__.setdefault("_column_views", {})
-        source, view = cache.get(key, (None, None))
+        source, view = self._column_views.get(key, (None, None))
         if source is not self.hf_dataset:
             view = self.hf_dataset.select_columns([key])  # same Arrow table, same custom transform
-            cache[key] = (self.hf_dataset, view)
+            self._column_views[key] = (self.hf_dataset, view)
         return view
 
     @classmethod
@@ -67,8 +70,9 @@ class ColumnQueryReader(DatasetReader):
         """A `ColumnQueryReader` with the state (metadata, loaded HF dataset, delta indices, ...) of `reader`."""
         if isinstance(reader, cls):
             return reader
-        adopted = cls.__new__(cls)
+        adopted = cls.__new__(cls)  # not __init__: the state is `reader`'s, nothing is loaded twice
         adopted.__dict__.update(reader.__dict__)
+        adopted._column_views = {}
         return adopted
 
 
