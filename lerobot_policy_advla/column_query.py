@@ -121,8 +121,16 @@ def uninstall() -> None:
 
 
 def install_from_env() -> bool:
-    """`install()` if ``ADVLA_COLUMN_QUERY`` asks for it (called when the plugin is imported); returns whether."""
-    if enabled_by_env():
+    """`install()` if ``ADVLA_COLUMN_QUERY`` asks for it (called when the plugin is imported); returns whether.
+
+    A value that is not a yes/no is logged as an error and leaves LeRobot's reader in place: raising here would
+    fail the plugin's import, which LeRobot only logs, and `--policy.type=advla` would become "an invalid choice".
+    """
+    try:
+        wanted = enabled_by_env()
+    except ValueError as err:
+        logger.error("%s The column query stays off.", err)
+        return False
+    if wanted:
         install()
-        return True
-    return False
+    return wanted

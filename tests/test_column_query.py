@@ -151,7 +151,7 @@ def test_reads_one_image_per_camera_frame(image_dataset, monkeypatch):
     assert stock == len(indices) * (2 + 2 * (CHUNK + 3 + 2))
 
 
-def test_switch_for_lerobot_train_factory(image_dataset, monkeypatch):
+def test_switch_for_lerobot_train_factory(monkeypatch, caplog):
     """`install` makes lerobot's dataset factory (lerobot-train's) build the column-query dataset; off by default."""
     assert factory.LeRobotDataset is LeRobotDataset
     try:
@@ -166,6 +166,10 @@ def test_switch_for_lerobot_train_factory(image_dataset, monkeypatch):
     assert column_query.enabled_by_env({"ADVLA_COLUMN_QUERY": "True"}) is True
     with pytest.raises(ValueError, match="ADVLA_COLUMN_QUERY must be one of"):
         column_query.enabled_by_env({"ADVLA_COLUMN_QUERY": "fast"})
+    monkeypatch.setenv("ADVLA_COLUMN_QUERY", "fast")  # at plugin import: an error message, the stock reader
+    with caplog.at_level("ERROR", logger="lerobot_policy_advla.column_query"):
+        assert column_query.install_from_env() is False
+    assert "must be one of" in caplog.text and factory.LeRobotDataset is LeRobotDataset
 
 
 def test_env_var_reaches_the_factory_through_the_plugin_import():
