@@ -172,6 +172,7 @@ def test_switch_for_lerobot_train_factory(monkeypatch, caplog):
     assert "must be one of" in caplog.text and factory.LeRobotDataset is LeRobotDataset
 
 
+@pytest.mark.slow  # heavy tier: a fresh interpreter (20 s); the switch itself is tested in-process above
 def test_env_var_reaches_the_factory_through_the_plugin_import():
     """What lerobot-train does: import the plugin (`register_third_party_plugins`), then build datasets through
     the factory. Off by default: this test process imported the plugin without the variable."""

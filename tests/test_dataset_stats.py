@@ -21,6 +21,7 @@ def _finetune(src, dataset, out, cwd):
             "--wandb.enable=false", "--seed=1000"]
 
 
+@pytest.mark.slow  # heavy tier: three CLI runs (77 s); the refusal itself is in test_verify_extensions.py
 def test_finetuning_on_collapsed_quantiles_is_refused_then_fixed_by_advla_widen_stats(tmp_path, tiny_checkpoint):
     dataset = write_dataset(tmp_path / "ds", n_episodes=4, episode_len=24, repo_id="local/advla_const",
                             constant_action_dim=3)

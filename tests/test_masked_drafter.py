@@ -404,6 +404,7 @@ def test_lerobot_train_with_both_drafters_logs_a_falling_loss_mdm(tmp_path):
     assert json.loads((ckpt / "config.json").read_text())["drafter"] == "both"
 
 
+@pytest.mark.slow  # heavy tier (38 s): lerobot-eval is in the fast suite through test_eval_cli.py
 def test_lerobot_eval_switches_the_drafter_and_refuses_masked_for_a_flow_checkpoint(tmp_path):
     """`lerobot-eval --policy.drafter=masked` on a `both` checkpoint runs (PushT, 4 steps); on a `flow` checkpoint
     it stops before any episode with the error that says why."""

@@ -213,6 +213,7 @@ def both_checkpoint(teleop_dataset, tmp_path_factory):
     return {"path": out / "checkpoints" / "000002" / "pretrained_model", "log": proc.stdout + proc.stderr}
 
 
+@pytest.mark.slow  # heavy tier (40 s): RTC rollout of a flow checkpoint stays in the fast suite
 def test_rtc_rollout_of_a_both_checkpoint_with_fused_selection(both_checkpoint, tmp_path):
     """`lerobot-rollout` (RTC engine) runs flow + masked drafts with `selection=fused` set on the command line:
     the flow drafts are guided, the masked drafts get the leftover's first inference_delay steps fixed."""

@@ -285,6 +285,7 @@ def test_head_checkpoint_round_trip_and_loading_across_head_settings(tmp_path, c
         ADVLAPolicy.from_pretrained(tmp_path / "broken")
 
 
+@pytest.mark.slow  # heavy tier (22 s): the head's training/loading are tested in-process above
 def test_lerobot_train_adds_and_trains_a_head_on_a_checkpoint(tmp_path, tiny_checkpoint):
     """`lerobot-train --policy.path=<ckpt> --policy.verify_head=value --policy.verify_head_only=true`: the real CLI
     logs L_head, and the saved policy has the source's weights bit-exact plus a trained head."""
