@@ -140,12 +140,9 @@ def measure_heldout(checkpoint: Path, out: Path, args) -> dict[str, np.ndarray]:
     M, H = args.num_drafts, cfg.chunk_size
     rec: dict[str, list] = {k: [] for k in ("flow", "masked", "scores", "confidence", "errors", "episode", "task")}
     tasks = sorted({t for b in batches for t in b["task"]})
-    for raw in batches:
-        batch = pre(dict(raw))
-        images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+    for raw, batch, prefix in vs.heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B, _, A = target.shape
-        prefix = model.prefill(images, ids, mask)
         flow = model.draft(prefix, M, noise=torch.randn(B, M, H, A, generator=gen))  # (B, M, H, A)
         masked, conf = model.masked_drafts(prefix, M, generator=gen)  # (B, M, H, A), (B, M)
         drafts = torch.cat([flow, masked], dim=1)  # (B, 2M, H, A)
@@ -266,24 +263,8 @@ def stage_latency(out: Path, args) -> dict:
     from verifier import load_policy
 
     policy, pre = load_policy(final_checkpoint(out, args.steps), "cpu")
-    model = policy.model
     batches = vs.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
-    names = list(LATENCY_VARIANTS)
-    times: dict[str, list[float]] = {k: [] for k in names}
-    for r in range(args.latency_rounds):
-        for i, raw in enumerate(batches):
-            batch = pre(dict(raw))
-            images, (ids, mask) = policy._images(batch), policy._prompt(batch)
-            for j in range(len(names)):
-                name = names[(i + j + r) % len(names)]
-                for k, v in LATENCY_VARIANTS[name].items():
-                    setattr(model.config, k, v)
-                t0 = time.perf_counter()
-                model.sample_actions(images, ids, mask, num_drafts=args.num_drafts,
-                                     generator=torch.Generator().manual_seed(1000 * r + i))
-                times[name].append(1000 * (time.perf_counter() - t0))
-    rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "p90_ms": float(np.quantile(v, 0.9)),
-                "calls": len(v), "overrides": LATENCY_VARIANTS[k]} for k, v in times.items()}
+    rows = vs.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts)
     base = rows["flow M argmin"]["median_ms"]
     for row in rows.values():
         row["median_vs_flow_M"] = row["median_ms"] / base

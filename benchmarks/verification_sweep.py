@@ -171,6 +171,13 @@ def load_heldout_batches(out: Path, chunk_size: int, max_frames: int, batch_size
     return batches
 
 
+def heldout_prefixes(policy, pre, batches: list[dict]):
+    """Per raw held-out batch: (raw, the preprocessed batch, the policy's cached VLM prefix of it)."""
+    for raw in batches:
+        batch = pre(dict(raw))
+        yield raw, batch, policy.model.prefill(policy._images(batch), *policy._prompt(batch))
+
+
 def token_number_index(tokenizer, texts: list[str], T: int) -> np.ndarray:
     """For each token of each text, the index of the number (DCT coefficient k*A + d) its first character
     belongs to; separators belong to the number before them, the end marker is -1. (N, T), padding -1."""
@@ -198,12 +205,9 @@ def measure_checkpoint(checkpoint: Path, out: Path, args) -> dict[str, np.ndarra
                                             "tok_number", "ar_actions", "ar_valid", "ar_error", "ar_lp_full",
                                             "task", "episode", "text_len")}
     tasks = sorted({t for b in batches for t in b["task"]})
-    for raw in batches:
-        batch = pre(dict(raw))
-        images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+    for raw, batch, prefix in heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B, _, A = target.shape
-        prefix = model.prefill(images, ids, mask)
         drafts = model.draft(prefix, M, noise=torch.randn(B, M, H, A, generator=gen))  # (B, M, H, A)
         texts = model.codec.encode(drafts.reshape(B * M, H, A).float())
         old_cap = model.config.max_action_tokens
@@ -650,8 +654,9 @@ def time_variants(policy, pre, batches: list[dict], variants: dict[str, dict], r
                 res = model.sample_actions(images, ids, mask, num_drafts=num_drafts, generator=gen)
                 times[name].append(1000 * (time.perf_counter() - t0))
                 drafts[name].append(int(res.num_drafted[0]) if res.num_drafted is not None else 1)
-    rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "calls": len(v),
-                "drafts_per_chunk": float(np.mean(drafts[k])), "overrides": variants[k]} for k, v in times.items()}
+    rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "p90_ms": float(np.quantile(v, 0.9)),
+                "calls": len(v), "drafts_per_chunk": float(np.mean(drafts[k])), "overrides": variants[k]}
+            for k, v in times.items()}
     for k, v in defaults.items():
         setattr(model.config, k, v)
     return rows

@@ -162,15 +162,13 @@ def measure_extensions(step: int, out: Path, args) -> dict[str, np.ndarray]:
     for name in ROUND_VARIANTS:
         rec[f"{name}/errors"], rec[f"{name}/scores"] = [], []
     n0 = 0
-    for i, raw in enumerate(batches):
-        batch = pre(dict(raw))
+    for i, (raw, batch, prefix) in enumerate(vs.heldout_prefixes(policy, pre, batches)):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B = target.shape[0]
         if not (np.array_equal(raw["episode_index"].numpy(), a["episode"][n0 : n0 + B])
                 and np.allclose(hold(target, is_pad).numpy(), a["target"][n0 : n0 + B], atol=1e-6)):
             raise RuntimeError(f"held-out batch {i} does not match the sweep's stored frames {n0}..{n0 + B}")
         drafts = torch.from_numpy(a["drafts"][n0 : n0 + B])  # (B, M, H, A)
-        prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
         head = -model.verify_head(drafts, prefix.head_context)  # (B, M)
         lm = model.verify(prefix, drafts)
         rec["head"].append(head.numpy())
