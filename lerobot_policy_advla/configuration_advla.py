@@ -37,7 +37,7 @@ def _check_choice(name: str, value: object, literal: object) -> None:
 
 
 def _check_positive(name: str, value: float, *, allow_zero: bool = False) -> None:
-    ok = value >= 0 if allow_zero else value > 0
+    ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
     if not ok:
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"`{name}` must be {bound}. Got {value!r}.")
@@ -128,6 +128,10 @@ class ADVLAConfig(PreTrainedConfig):
         fm_loss_weight: lambda in L = L_AR + lambda * L_FM.
         time_sampling_*: t ~ Beta(alpha, beta) * scale + offset (LeRobot / openpi convention).
         optimizer_* / scheduler_*: AdamW and cosine-with-warmup presets used by `lerobot-train`.
+        expert_lr_scale: The flow-matching expert's learning rate is `expert_lr_scale` times `optimizer_lr` (its
+            own AdamW param group; the schedule scales both groups alike); 1 = one learning rate for everything.
+            Applied through `get_optim_params`, i.e. with lerobot-train's `use_policy_training_preset` (its
+            default); without the preset LeRobot optimizes `policy.parameters()` at one learning rate.
         dtype: ``bfloat16`` makes `lerobot-train` use bf16 mixed precision (GPUs); ``float32`` otherwise.
         action_frame: ``absolute`` targets, or ``chunk_relative`` deltas w.r.t. the state at chunk start.
         rtc_config: Real-time chunking guidance for the drafts (`lerobot-rollout --inference.type=rtc`).
@@ -245,6 +249,7 @@ class ADVLAConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-10
     optimizer_grad_clip_norm: float = 10.0
+    expert_lr_scale: float = 1.0
     scheduler_warmup_steps: int = 1_000
     scheduler_decay_steps: int = 30_000
     scheduler_decay_lr: float = 2.5e-6
@@ -296,6 +301,7 @@ class ADVLAConfig(PreTrainedConfig):
                      "expert_num_layers", "expert_num_heads", "fast_scale", "selection_k"):
             _check_positive(name, getattr(self, name))
         _check_positive("fm_loss_weight", self.fm_loss_weight, allow_zero=True)
+        _check_positive("expert_lr_scale", self.expert_lr_scale)
         _check_positive("adaptive_drafts", self.adaptive_drafts, allow_zero=True)
         _check_positive("draft_agreement", self.draft_agreement, allow_zero=True)
         if self.adaptive_drafts and not 2 <= self.adaptive_drafts < self.num_drafts:

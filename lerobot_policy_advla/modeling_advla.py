@@ -925,8 +925,19 @@ class ADVLAPolicy(PreTrainedPolicy):
             for p in self.model.backbone.vision_parameters():
                 p.requires_grad_(False)
 
-    def get_optim_params(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
+    def get_optim_params(self) -> list[nn.Parameter] | list[dict]:
+        """The trainable parameters; with `expert_lr_scale` != 1 two AdamW param groups, the flow expert's at
+        `optimizer_lr * expert_lr_scale` (LeRobot's scheduler then scales both groups by the same factor)."""
+        trainable = [p for p in self.parameters() if p.requires_grad]
+        if self.config.expert_lr_scale == 1.0:
+            return trainable
+        in_expert = {id(p) for p in self.model.expert.parameters()}
+        expert = [p for p in trainable if id(p) in in_expert]
+        rest = [p for p in trainable if id(p) not in in_expert]
+        groups = [{"params": rest}] if rest else []
+        if expert:
+            groups.append({"params": expert, "lr": self.config.optimizer_lr * self.config.expert_lr_scale})
+        return groups
 
     def reset(self) -> None:
         from .relative_actions import reset_chunk_anchors

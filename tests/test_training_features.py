@@ -366,3 +366,44 @@ def test_peft_without_a_checkpoint_is_refused_with_the_fix():
     policy = ADVLAPolicy(tiny_config())
     with pytest.raises(ValueError, match=r"--policy.path=<checkpoint>/pretrained_model"):
         policy.wrap_with_peft(peft_cli_overrides={"method_type": "LORA", "r": 4})  # what lerobot-train calls
+
+
+# ---- expert learning rate -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_expert_lr_scale_moves_the_expert_scale_times_as_far_as_the_vlm_in_one_adamw_step(scale):
+    """Built as lerobot-train builds it (the policy's optimizer and scheduler presets over `get_optim_params`):
+    AdamW's first step moves every parameter with a gradient by lr * grad / (|grad| + eps) ~ lr elementwise, so
+    the expert's median step / the backbone's must be `expert_lr_scale`, through warmup (the scheduler scales
+    both groups alike). In-test mutation: the expert group built without the scale must fail at scale 3."""
+    from lerobot_policy_advla import make_advla_pre_post_processors
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    cfg = tiny_config(expert_lr_scale=scale, optimizer_lr=1e-3, scheduler_warmup_steps=10)
+    torch.manual_seed(0)
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(2, cfg.chunk_size))
+
+    def step_ratio(policy) -> float:
+        groups = policy.get_optim_params()
+        flat = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
+        assert len(flat) == len({id(p) for p in flat}) == sum(p.requires_grad for p in policy.parameters())
+        opt = cfg.get_optimizer_preset().build(groups)
+        sched = cfg.get_scheduler_preset().build(opt, num_training_steps=100)
+        before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+        policy.forward(batch)[0].backward()
+        opt.step()
+        sched.step()
+        moved = {n: (p.detach() - before[n]).abs() for n, p in policy.named_parameters()}
+        med = lambda prefix: torch.cat([m[m > 0].flatten() for n, m in moved.items() if n.startswith(prefix)]).median()  # noqa: E731
+        return float(med("model.expert.") / med("model.backbone."))
+
+    policy = ADVLAPolicy(cfg)
+    assert step_ratio(policy) == pytest.approx(scale, rel=0.05)
+    if scale != 1.0:  # mutation: both groups at optimizer_lr
+        torch.manual_seed(0)
+        mutated = ADVLAPolicy(cfg)
+        unscaled = [{"params": g["params"]} for g in mutated.get_optim_params()]
+        mutated.get_optim_params = lambda: unscaled
+        assert step_ratio(mutated) == pytest.approx(1.0, rel=0.05)
