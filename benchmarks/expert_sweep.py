@@ -1,6 +1,8 @@
 """The flow-matching drafter against what a user would pick instead (LeRobot's SmolVLA), offline, on the CPU.
 
     python benchmarks/expert_sweep.py sampler  --sweep outputs/verification_sweep --out outputs/expert_sweep
+    python benchmarks/expert_sweep.py steps    --sweep outputs/verification_sweep --out outputs/expert_sweep \
+        --euler-steps 1,2,4
     python benchmarks/expert_sweep.py train    --sweep outputs/verification_sweep --out outputs/expert_sweep \
         --variant layers --overrides=--policy.expert_context=layers
     python benchmarks/expert_sweep.py compare  --sweep outputs/verification_sweep --out outputs/expert_sweep
@@ -16,6 +18,8 @@ Stages (each writes JSON into --out; `report` assembles them into benchmarks/res
 - `sampler`: no retraining. On the sweep's final ADVLA checkpoint, `diffusion`, `adv` (paper argmin) and
   `draft_mean` held-out chunk MSE vs the number of Euler steps (`num_steps`) and the noise temperature (the
   initial noise times T), the same M noises per frame under every setting;
+- `steps`: few Euler steps (1, 2, 4) with the M drafts' spread: one step from pure noise must land every draft on
+  the same chunk (the expert's E[a | obs]) if training and sampling share the time convention;
 - `train`: the sweep's exact `lerobot-train` recipe plus `--overrides` (e.g. `--policy.expert_context=layers`),
   into <out>/<variant>/train, with its wall time and the box load before/after;
 - `compare`: the sweep's ADVLA checkpoint and every trained variant, at the final step, against SmolVLA.
@@ -65,7 +69,7 @@ def smolvla_mse_rows(sweep: Path, batches: list[dict], seed: int) -> np.ndarray:
 
 @torch.no_grad()
 def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict], num_drafts: int,
-               seed: int) -> dict[str, np.ndarray]:
+               seed: int, spreads: dict | None = None) -> dict[str, np.ndarray]:
     """Per-frame raw MSE of `diffusion`, `adv` (paper argmin) and `draft_mean` under each setting
     ({name: {"num_steps": k, "temperature": T}}; missing keys: the checkpoint's own num_steps, T = 1).
 
@@ -74,8 +78,11 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
     the draft mean; `diffusion` is the first draft (its noise is the first draft's: `sample_actions(mode=
     "diffusion", noise=noise[:, :1])` computes the same chunk, drafts being independent given their noise).
     One generator (seeded like the sweep's `stage_smolvla_heldout`) draws one (B, M, H, A) noise per batch,
-    shared by every setting (times T). Returns {"<setting> <rule>": (N,)}.
+    shared by every setting (times T). Returns {"<setting> <rule>": (N,)}; `spreads`, when given, receives
+    {"<setting>": (N,)} the M drafts' mean pairwise squared distance (normalized units, `draft_spread`).
     """
+    from lerobot_policy_advla.verifier import draft_spread
+
     from lerobot.policies.factory import make_pre_post_processors
     from verifier import load_policy
 
@@ -100,8 +107,12 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
                           "diffusion": drafts[:, 0], "draft_mean": drafts.mean(1)}
                 for rname, chunk in chunks.items():
                     rows.setdefault(f"{sname} {rname}", []).append(vs.raw_chunk_mse(post(chunk), target, is_pad))
+                if spreads is not None:
+                    spreads.setdefault(sname, []).append(draft_spread(drafts))
     finally:
         cfg.num_steps, cfg.selection = default_steps, default_selection
+    if spreads is not None:
+        spreads.update({k: torch.cat(v).numpy() for k, v in spreads.items()})
     return {k: torch.cat(v).numpy() for k, v in rows.items()}
 
 
@@ -130,6 +141,25 @@ def stage_sampler(args) -> dict:
     rows = advla_rows(vs.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed)
     return {"checkpoint": str(vs.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
             "smolvla_mse": float(base.mean()), "settings": settings, "rows": paired_summary(rows, base, episodes),
+            "seconds": time.perf_counter() - t0}
+
+
+def stage_steps(args) -> dict:
+    """Few Euler steps on the sweep's final checkpoint, with the drafts' spread: the sampler check of the time
+    convention. For x_t = t * noise + (1 - t) * a, the exact velocity at t = 1 is noise - E[a | obs], so ONE Euler
+    step from t = 1 lands on E[a | obs] whatever the noise: 1-step drafts must (nearly) coincide (spread ~ 0) and
+    score like the mean of many drafts. A mirrored time convention (the expert trained with t = 0 as noise)
+    would leave them spread out. More steps then trade that mean for samples of the learned distribution."""
+    batches, episodes = heldout(args.sweep, args)
+    settings = {f"steps={k} T=1": {"num_steps": k} for k in args.euler_steps}
+    t0 = time.perf_counter()
+    base = smolvla_rows(args.sweep, batches, args.seed, args.out / "smolvla_rows.npz")
+    spreads: dict = {}
+    rows = advla_rows(vs.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed,
+                      spreads=spreads)
+    return {"checkpoint": str(vs.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
+            "smolvla_mse": float(base.mean()), "settings": settings, "rows": paired_summary(rows, base, episodes),
+            "spread": {k: {"mean": float(v.mean()), "median": float(np.median(v))} for k, v in spreads.items()},
             "seconds": time.perf_counter() - t0}
 
 
@@ -238,7 +268,18 @@ def render_markdown(result: dict) -> str:
 
 def render_stage(name: str, part: dict) -> list[str]:
     lines = []
-    if name == "sampler":
+    if name == "steps":
+        s = part
+        lines += [f"### Few Euler steps and the drafts' spread ({s['frames']} held-out frames, checkpoint "
+                  f"`{s['checkpoint']}`)", "", "The time-convention check (`stage_steps`): one Euler step from t = 1 "
+                  "lands on the expert's estimate of E[a | obs] whatever the noise, so 1-step drafts must nearly "
+                  "coincide. Spread = the M drafts' mean pairwise squared distance, normalized units.", "",
+                  common.markdown_table(["setting", "spread (mean / median)", "diffusion MSE", "adv MSE",
+                                         "draft_mean MSE"],
+                                        [[k, f"{v['mean']:.2e} / {v['median']:.2e}",
+                                          *(f"{s['rows'][f'{k} {r}']['mse']:.4f}" for r in RULES)]
+                                         for k, v in s["spread"].items()]), ""]
+    elif name == "sampler":
         s = part
         lines += [f"### Sampler settings, no retraining ({s['frames']} held-out frames, checkpoint `{s['checkpoint']}`)",
                   "", f"SmolVLA (same frames, same loop, its default 10 Euler steps): {s['smolvla_mse']:.4f}. "
@@ -267,7 +308,7 @@ def render_stage(name: str, part: dict) -> list[str]:
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["sampler", "train", "compare", "report"])
+    p.add_argument("stage", choices=["sampler", "steps", "train", "compare", "report"])
     p.add_argument("--sweep", type=Path, default=Path("outputs/verification_sweep"),
                    help="verification_sweep.py's --out: dataset, checkpoints, SmolVLA")
     p.add_argument("--out", type=Path, default=Path("outputs/expert_sweep"))
@@ -291,16 +332,16 @@ def main(argv=None) -> int:
     if args.stage == "train":
         stage_train(args)
         return 0
-    if args.stage in ("sampler", "compare"):
+    if args.stage in ("sampler", "steps", "compare"):
         info = common.machine_info("cpu")
-        res = stage_sampler(args) if args.stage == "sampler" else stage_compare(args)
+        res = {"sampler": stage_sampler, "steps": stage_steps, "compare": stage_compare}[args.stage](args)
         res["machine"] = common.finish_machine_info(info)
         res["command"] = " ".join(["python", *sys.argv])
-        name = "sampler" if args.stage == "sampler" else f"compare_{args.steps:06d}"
+        name = args.stage if args.stage != "compare" else f"compare_{args.steps:06d}"
         common.write_json(args.out / f"{name}.json", res)
         return 0
     parts = {p.stem: json.loads(p.read_text()) for p in sorted(args.out.glob("sampler.json"))
-             + sorted(args.out.glob("compare_*.json"))}
+             + sorted(args.out.glob("steps.json")) + sorted(args.out.glob("compare_*.json"))}
     result = {"benchmark": "expert_sweep", "stages": parts,
               "command": " ".join(["python", *sys.argv])}
     result = json.loads(json.dumps(result, default=str))

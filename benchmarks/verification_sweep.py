@@ -167,7 +167,7 @@ def _run_lerobot_train(cmd: list[str], out: Path, name: str) -> None:
 # ---- held-out frames: the same drafts under every scoring rule ---------------------------------------------
 
 
-def load_heldout_batches(out: Path, chunk_size: int, max_frames: int, batch_size: int) -> tuple[list[dict], list]:
+def load_heldout_batches(out: Path, chunk_size: int, max_frames: int, batch_size: int) -> list[dict]:
     """Raw batches of frames spread evenly over the held-out episodes, with their episode index."""
     from verifier import load_frames
 
