@@ -16,6 +16,8 @@ Every rule is paired per frame with `draft_mean` and with the paper's rule; 95% 
 episodes (`cluster_ci`). The paper's score (mean log-likelihood over the full vocabulary) throughout.
 
     python benchmarks/verify_mean.py [--sweep outputs/verification_sweep] [--budgets 300,600,1200,1800,3000]
+
+It writes benchmarks/results/verify_mean.{json,md} and the README's VERIFY-MEAN block.
 """
 
 from __future__ import annotations
@@ -125,6 +127,35 @@ def render_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+README_BEGIN = "<!-- VERIFY-MEAN:BEGIN (benchmarks/verify_mean.py) -->"
+README_END = "<!-- VERIFY-MEAN:END -->"
+
+
+def readme_summary(result: dict) -> str:
+    """The README's block: every rule minus `draft_mean` per budget (the table a user should read first)."""
+    names = {RULES[0]: "paper `adv` (argmin)", RULES[1]: "argmin over drafts + their mean",
+             RULES[4]: "one Euler step (`diffusion`, `num_steps=1`)"}
+    rows = []
+    for step, r in sorted(result["budgets"].items(), key=lambda kv: int(kv[0])):
+        rr = r["rules"]
+        rows.append([step, f"{rr[RULES[3]]['mse']:.3f}", f"{r['random_draft_mse'] - rr[RULES[3]]['mse']:+.3f}",
+                     *(f"{rr[k]['minus_draft_mean']:+.4f} {_ci(rr[k]['ci95_minus_draft_mean'])}" for k in names),
+                     f"{100 * rr[RULES[1]]['picked_mean']:.0f}%"])
+    machine = common.machine_line(result["machine"])
+    return "\n".join([
+        "", "Every rule minus `draft_mean` (the mean of the same M = 8 drafts, no verify pass), held-out MSE in "
+        "normalized units, paired per frame, 95% CI over the 8 held-out episodes (> 0: worse than the mean; "
+        "[full report](benchmarks/results/verify_mean.md); machine: " + machine + "):", "",
+        common.markdown_table(["steps", "draft_mean MSE", "random draft - mean", *names.values(),
+                               "verifier picked the mean"], rows), ""])
+
+
+def update_readme(readme: Path, summary: str) -> None:
+    from report import replace_between
+
+    replace_between(readme, README_BEGIN, README_END, summary)
+
+
 def _ci(ci) -> str:
     return f"[{ci[0]:+.4f}, {ci[1]:+.4f}]"
 
@@ -136,6 +167,9 @@ def parse_args(argv=None):
     p.add_argument("--max-frames", type=int, default=256)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verify_mean")
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None,
+                   default=Path(__file__).resolve().parent.parent / "README.md",
+                   help="rewrite its VERIFY-MEAN block ('' to skip)")
     return p.parse_args(argv)
 
 
@@ -152,6 +186,8 @@ def main(argv=None) -> int:
     result = {"benchmark": "verify_mean", "budgets": budgets, "machine": common.finish_machine_info(info),
               "command": " ".join(["python", *sys.argv])}
     common.write_outputs(args.results, result, render_markdown(result))
+    if args.readme:
+        update_readme(args.readme, readme_summary(result))
     return 0
 
 

@@ -81,3 +81,30 @@ def test_held_out_measurement_runs_on_a_real_checkpoint(tiny_checkpoint, tmp_pat
     summary = vs.summarize_heldout(arrays)
     assert set(vs.SUMMARY_RULES) <= set(summary["rules"])
     assert all(np.isfinite(r["mse"]) for r in summary["rules"].values())
+
+
+def test_verify_mean_summary_scores_the_mean_as_a_candidate_and_pairs_every_rule_per_frame():
+    """benchmarks/verify_mean.py: candidates = M drafts + their mean + the one-step draft. A score that favours
+    the mean must pick it (and then equal draft_mean exactly); one that ignores it must not; every rule's
+    difference to draft_mean is paired frame by frame. In-test mutation: the one-step draft's errors taken from
+    other frames (same values, broken pairing) must change its interval against draft_mean."""
+    import verify_mean
+
+    rng = np.random.default_rng(0)
+    n, m = 40, 4
+    errors = rng.uniform(0.1, 1.0, size=(n, m + 2))  # (n, M + 2): drafts, mean, one-step
+    episode = np.arange(n) // 5
+    favour_mean = np.where(np.arange(m + 2) == m, 10.0, rng.normal(size=(n, m + 2)))
+    ignore_mean = np.where(np.arange(m + 2) >= m, -10.0, rng.normal(size=(n, m + 2)))
+    common = {"errors": errors, "episode": episode, "num_drafts": np.array(m)}
+    fav = verify_mean.summarize({**common, "scores": favour_mean})["rules"]
+    ign = verify_mean.summarize({**common, "scores": ignore_mean})["rules"]
+    with_mean, paper, mean_rule = verify_mean.RULES[1], verify_mean.RULES[0], verify_mean.RULES[3]
+    assert fav[with_mean]["picked_mean"] == 1.0 and fav[with_mean]["minus_draft_mean"] == 0.0
+    assert fav[with_mean]["ci95_minus_draft_mean"] == [0.0, 0.0]
+    assert ign[with_mean]["picked_mean"] == 0.0 and ign[with_mean]["mse"] == ign[paper]["mse"]
+    assert fav[mean_rule]["mse"] == pytest.approx(errors[:, m].mean())
+    shuffled = errors[rng.permutation(n)]  # the mutation: candidates' errors of other frames
+    mutated = verify_mean.summarize({**common, "errors": np.concatenate([errors[:, :m + 1], shuffled[:, m + 1:]], 1),
+                                     "scores": favour_mean})["rules"]
+    assert mutated[verify_mean.RULES[4]]["ci95_minus_draft_mean"] != fav[verify_mean.RULES[4]]["ci95_minus_draft_mean"]
