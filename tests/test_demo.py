@@ -136,3 +136,24 @@ def test_readme_demo_table_is_the_committed_report():
                                           "--readme README.md")
     result["timings_s"]["train_s"] += 60.0
     assert readme_table(result) != block
+
+
+def test_cheap_rules_are_paired_with_the_executed_draft_and_absent_from_old_reports():
+    """What verification must beat (mean of the drafts, one Euler step), minus the *executed* draft per frame.
+    In-test mutation: pairing with draft 0 instead of the chosen one must change the difference. A report
+    written before these were measured (no per-frame lists) has neither key, so its table renders as before."""
+    from lerobot_policy_advla.demo.verifier_analysis import VerifierStats, cheap_rules_summary
+
+    error, ppl = _frames()
+    chosen = ppl.argmin(1)
+    mean_err = (error.mean(1) * 0.5).tolist()  # a mean that is better than the average draft
+    s = cheap_rules_summary(error, chosen, mean_err, None)
+    err_chosen = error[torch.arange(error.shape[0]), chosen]
+    assert s["draft_mean_minus_chosen"]["mean"] == pytest.approx(float((torch.tensor(mean_err) - err_chosen).mean()),
+                                                                 rel=1e-5)
+    assert "one_step_minus_chosen" not in s
+    wrong = cheap_rules_summary(error, torch.zeros_like(chosen), mean_err, None)  # the mutation: draft 0
+    assert wrong["draft_mean_minus_chosen"]["mean"] != pytest.approx(s["draft_mean_minus_chosen"]["mean"], rel=1e-3)
+    old = VerifierStats(frames=error.shape[0], num_drafts=error.shape[1], perplexity=ppl.tolist(),
+                        error=error.tolist(), chosen=chosen.tolist()).summary()
+    assert not {"draft_mean_minus_chosen", "one_step_minus_chosen"} & set(old)

@@ -98,6 +98,11 @@ def _markdown(result: dict, plot_name: str) -> str:
         f"| chosen beats random | {100 * s['chosen_beats_random_rate']:.0f}% of frames | |",
         f"| rank correlation perplexity vs error (Spearman, mean over frames) | "
         f"{_ci_row(s['spearman_ppl_vs_error'], '+.3f')} |",
+        *([f"| what verification must beat: mean of the drafts - chosen (< 0: the mean is better; MSE "
+           f"{s['mse_draft_mean']:.4f}) | {_ci_row(s['draft_mean_minus_chosen'], '+.4f')} |"]
+          if "draft_mean_minus_chosen" in s else []),
+        *([f"| one Euler step (`diffusion`, `num_steps=1`) - chosen (MSE {s['mse_one_step']:.4f}) | "
+           f"{_ci_row(s['one_step_minus_chosen'], '+.4f')} |"] if "one_step_minus_chosen" in s else []),
         *(["", f"_{result['verifier']['note']}_"] if result["verifier"].get("note") else []),
         "",
         "## Training",

@@ -10,7 +10,11 @@ reported. What is reported, per frame and then over frames:
   definition of "random" in this report);
 - chosen - random, paired per frame, with a 95% bootstrap interval over frames (< 0: verification helps);
 - the oracle gap chosen - oracle (oracle = the frame's lowest-error draft): what a perfect verifier would gain;
-- the mean per-frame Spearman rank correlation of perplexity with error (> 0: lower perplexity, lower error).
+- the mean per-frame Spearman rank correlation of perplexity with error (> 0: lower perplexity, lower error);
+- what verification has to beat, on the same frames: the mean of the M drafts (`selection=draft_mean`, no verify
+  pass) and one Euler step from noise (`inference_mode=diffusion`, `num_steps=1`: the expert's estimate of
+  E[a | obs]), each minus chosen (< 0: the cheap rule is the better chunk). On scripted, deterministic
+  demonstrations both usually win (docs/verification.md); verification can only pay where they do not.
 Frames of one episode are correlated, so with few held-out episodes the intervals are optimistic.
 """
 
@@ -31,9 +35,13 @@ class VerifierStats:
     perplexity: list[list[float]]  # (frames, M) perplexity of each draft's text
     error: list[list[float]]  # (frames, M) MSE of each draft to the recorded chunk
     chosen: list[int]  # (frames,) the draft the policy executed (argmin perplexity)
+    mean_error: list[float] | None = None  # (frames,) MSE of the mean of the M drafts
+    one_step_error: list[float] | None = None  # (frames,) MSE of a one-Euler-step draft
 
     def summary(self) -> dict[str, float | list[float]]:
-        return selection_summary(torch.tensor(self.perplexity), torch.tensor(self.error), torch.tensor(self.chosen))
+        s = selection_summary(torch.tensor(self.perplexity), torch.tensor(self.error), torch.tensor(self.chosen))
+        return s | cheap_rules_summary(torch.tensor(self.error), torch.tensor(self.chosen), self.mean_error,
+                                       self.one_step_error)
 
     def to_dict(self) -> dict:
         return {**asdict(self), "summary": self.summary()}
@@ -80,6 +88,19 @@ def selection_summary(perplexity: torch.Tensor, error: torch.Tensor, chosen: tor
     }
 
 
+def cheap_rules_summary(error: torch.Tensor, chosen: torch.Tensor, mean_error, one_step_error) -> dict:
+    """`draft_mean_minus_chosen` / `one_step_minus_chosen` (paired per frame, 95% CI) where those errors were
+    measured (reports written before they existed have neither)."""
+    err_chosen = error[torch.arange(error.shape[0]), chosen]
+    out = {}
+    for key, errs in (("draft_mean", mean_error), ("one_step", one_step_error)):
+        if errs is not None:
+            e = torch.tensor(errs, dtype=err_chosen.dtype)
+            out[f"mse_{key}"] = float(e.mean())
+            out[f"{key}_minus_chosen"] = _mean_ci(e - err_chosen)
+    return out
+
+
 def heldout_batches(checkpoint: Path, dataset_root: Path, repo_id: str, episodes: list[int], *, max_frames: int,
                     batch_size: int):
     """(policy, preprocessed batches) for frames of `episodes` with their action chunks, through the checkpoint's
@@ -124,15 +145,28 @@ def analyze_verifier(
     policy, batches = heldout_batches(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
                                       batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
-    ppl_rows, err_rows, chosen = [], [], []
+    one_gen = torch.Generator().manual_seed(seed + 1)  # its own stream: the M drafts stay those of earlier reports
+    model, cfg = policy.model, policy.config
+    ppl_rows, err_rows, chosen, mean_err, one_err = [], [], [], [], []
     for batch in batches:
         images = policy._images(batch)
         ids, mask = policy._prompt(batch)
-        out = policy.model.sample_actions(images, ids, mask, mode="adv", num_drafts=num_drafts, generator=gen)
+        out = model.sample_actions(images, ids, mask, mode="adv", num_drafts=num_drafts, generator=gen)
         target = batch["action"][:, None]  # (B, 1, H, A) normalized
         valid = (~batch["action_is_pad"])[:, None, :, None].float()  # (B, 1, H, 1)
-        err = ((out.drafts - target).pow(2) * valid).sum((2, 3)) / (valid.sum((2, 3)) * target.shape[-1])  # (B, M)
+
+        def mse(chunks: torch.Tensor) -> torch.Tensor:  # (B, K, H, A) -> (B, K)
+            return ((chunks - target).pow(2) * valid).sum((2, 3)) / (valid.sum((2, 3)) * target.shape[-1])
+
+        steps, cfg.num_steps = cfg.num_steps, 1
+        try:  # one Euler step from noise, the same prefix the drafts had
+            one = model.draft(model.prefill(images, ids, mask), 1, generator=one_gen)  # (B, 1, H, A)
+        finally:
+            cfg.num_steps = steps
         ppl_rows += torch.exp(-out.scores).tolist()
-        err_rows += err.tolist()
+        err_rows += mse(out.drafts).tolist()
         chosen += out.chosen.tolist()
-    return VerifierStats(frames=len(chosen), num_drafts=num_drafts, perplexity=ppl_rows, error=err_rows, chosen=chosen)
+        mean_err += mse(out.drafts.mean(1, keepdim=True))[:, 0].tolist()
+        one_err += mse(one)[:, 0].tolist()
+    return VerifierStats(frames=len(chosen), num_drafts=num_drafts, perplexity=ppl_rows, error=err_rows, chosen=chosen,
+                         mean_error=mean_err, one_step_error=one_err)
