@@ -565,6 +565,33 @@ def _merge_sim(done: dict, new: dict) -> dict:
     return merged
 
 
+def pool_sim(base: dict, extra: dict) -> dict:
+    """One budget's sim results on more seeds: `base` and `extra` (the `sim` stage run with another --out and
+    --sim-start-seed) pooled per task for the variants both ran, paired differences over all their episodes.
+    Refuses overlapping seeds (an episode counted twice)."""
+    names = [n for n in base["modes"] if n in extra["modes"]]
+    per_task = {}
+    for t in TASKS:
+        per_task[t] = {}
+        for n in names:
+            a, b = base["per_task"][t][n], extra["per_task"][t][n]
+            if set(a["seeds"]) & set(b["seeds"]):
+                raise ValueError(f"{t} / {n}: seeds {sorted(set(a['seeds']) & set(b['seeds']))} are in both runs; "
+                                 "run the extra seeds with a --sim-start-seed past the first run's")
+            per_task[t][n] = {"successes": a["successes"] + b["successes"], "seeds": a["seeds"] + b["seeds"],
+                              "wall_s": a["wall_s"] + b["wall_s"]}
+    modes = {}
+    for n in names:
+        succ = [x for t in TASKS for x in per_task[t][n]["successes"]]
+        lo, hi = common.wilson_interval(sum(succ), len(succ))
+        modes[n] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
+                    "episodes": len(succ)}
+    res = {"modes": modes, "per_task": per_task,
+           "seeds": sorted({x for t in TASKS for n in names for x in per_task[t][n]["seeds"]})}
+    res["paired_differences"] = _all_paired(res)
+    return res
+
+
 def _all_paired(res: dict) -> dict:
     import sim_success
 
@@ -773,6 +800,15 @@ def render_markdown(result: dict) -> str:
         drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
                  for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
         lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+    if result.get("sim_pooled"):
+        lines += ["## Simulation on more seeds (pooled: the episodes above plus a second run on later seeds)", ""]
+        rows = [[step, mode, f"{100 * r['success_rate']:.0f}%", _ci([100 * x for x in r["ci95"]], 0),
+                 f"{r['successes']}/{r['episodes']}"] for step, s in result["sim_pooled"].items()
+                for mode, r in s["modes"].items()]
+        lines += [common.markdown_table(["steps", "variant", "success", "95% CI (Wilson)", "successes"], rows), ""]
+        drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
+                 for step, s in result["sim_pooled"].items() for k, d in s["paired_differences"].items()]
+        lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
     if result.get("smolvla"):
         lines += ["## SmolVLA baseline on the same data", "", f"Command: `{result['smolvla']['train_command']}`", "",
                   *smolvla_lines(result["smolvla"]), ""]
@@ -829,6 +865,12 @@ def readme_summary(result: dict) -> str:
         lines += ["MetaWorld success, the same 20 (task, seed) episodes per variant (5 seeds x 4 tasks, <= "
                   f"{result.get('sim_max_steps', 150)} steps, fast renderer):", "",
                   common.markdown_table(["steps", *names, "adv - diffusion, points (95% CI)"], srows), ""]
+    for step, s in sorted(result.get("sim_pooled", {}).items(), key=lambda kv: int(kv[0])):
+        n = next(iter(s["modes"].values()))["episodes"]
+        lines += [f"On {n} episodes at {step} steps (the 20 above plus {n - 20} on later seeds, pooled): "
+                  + ", ".join(f"{k} {r['successes']}/{r['episodes']}" for k, r in s["modes"].items()) + "; "
+                  + ", ".join(f"{k} {d['points']:+.1f} points {_ci(d['ci95_points'], 1)}"
+                              for k, d in s["paired_differences"].items()) + ".", ""]
     if result.get("smolvla"):
         lines += [*smolvla_lines(result["smolvla"]), ""]
     if result.get("latency"):
@@ -941,6 +983,8 @@ def parse_args(argv=None):
     p.add_argument("--sim-episodes", type=int, default=5, help="seeds per task (paired across modes)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
+    p.add_argument("--sim-pool", type=Path, default=None,
+                   help="report: another sweep folder whose sim/ holds the same budgets on later seeds (pooled)")
     p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=Path(__file__).resolve().parent.parent / "README.md",
                    help="README whose VERIFICATION-SWEEP block `report` rewrites ('' to skip)")
     p.add_argument("--latency-budget", type=int, default=STEPS)
@@ -983,6 +1027,10 @@ def main(argv=None) -> int:
         if args.stage in ("report", "all"):
             result["sim_max_steps"] = args.sim_max_steps
             result["sim"] = {int(f.stem): json.loads(f.read_text()) for f in sorted((out / "sim").glob("*.json"))}
+            if args.sim_pool:  # the same budgets on more seeds (another --out): pooled per budget
+                result["sim_pooled"] = {int(f.stem): pool_sim(result["sim"][int(f.stem)], json.loads(f.read_text()))
+                                        for f in sorted((args.sim_pool / "sim").glob("*.json"))
+                                        if int(f.stem) in result["sim"]}
             if (out / "latency.json").exists():
                 result["latency"] = json.loads((out / "latency.json").read_text())
             if (out / "smolvla_heldout.json").exists():

@@ -108,3 +108,22 @@ def test_verify_mean_summary_scores_the_mean_as_a_candidate_and_pairs_every_rule
     mutated = verify_mean.summarize({**common, "errors": np.concatenate([errors[:, :m + 1], shuffled[:, m + 1:]], 1),
                                      "scores": favour_mean})["rules"]
     assert mutated[verify_mean.RULES[4]]["ci95_minus_draft_mean"] != fav[verify_mean.RULES[4]]["ci95_minus_draft_mean"]
+
+
+def _sim_run(seeds: list[int], succ: dict[str, list[bool]]) -> dict:
+    per_task = {t: {n: {"successes": list(v), "seeds": list(seeds), "wall_s": 1.0} for n, v in succ.items()}
+                for t in vs.TASKS}
+    return {"modes": {n: {} for n in succ}, "per_task": per_task}
+
+
+def test_pool_sim_adds_later_seeds_pairs_per_episode_and_refuses_a_seed_counted_twice():
+    base = _sim_run([0, 1], {"adv": [True, False], "diffusion": [False, False], "smolvla": [True, True]})
+    extra = _sim_run([2, 3], {"adv": [True, True], "diffusion": [True, False]})
+    pooled = vs.pool_sim(base, extra)
+    assert set(pooled["modes"]) == {"adv", "diffusion"}  # smolvla ran on the first seeds only: left out
+    n = 4 * len(vs.TASKS)
+    assert pooled["modes"]["adv"]["episodes"] == n and pooled["modes"]["adv"]["successes"] == 3 * len(vs.TASKS)
+    d = pooled["paired_differences"]["adv - diffusion"]
+    assert d["n"] == n and d["points"] == pytest.approx(50.0)
+    with pytest.raises(ValueError, match="in both runs"):
+        vs.pool_sim(base, _sim_run([1, 2], {"adv": [True, True], "diffusion": [True, False]}))
