@@ -274,8 +274,7 @@ def render_stage(name: str, part: dict) -> list[str]:
                   f"`{s['checkpoint']}`)", "", "The time-convention check (`stage_steps`): one Euler step from t = 1 "
                   "lands on the expert's estimate of E[a | obs] whatever the noise, so 1-step drafts must nearly "
                   "coincide. Spread = the M drafts' mean pairwise squared distance, normalized units.", "",
-                  common.markdown_table(["setting", "spread (mean / median)", "diffusion MSE", "adv MSE",
-                                         "draft_mean MSE"],
+                  common.markdown_table(["setting", "spread (mean / median)", *(f"{r} MSE" for r in RULES)],
                                         [[k, f"{v['mean']:.2e} / {v['median']:.2e}",
                                           *(f"{s['rows'][f'{k} {r}']['mse']:.4f}" for r in RULES)]
                                          for k, v in s["spread"].items()]), ""]
