@@ -314,7 +314,8 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=vs.STEPS)
     p.add_argument("--save-freq", type=int, default=vs.SAVE_FREQ)
     p.add_argument("--variant", default="layers", help="train: the run's folder name under --out")
-    p.add_argument("--overrides", nargs="*", default=[], help="train: extra lerobot-train flags")
+    p.add_argument("--overrides", action="append", default=[],
+                   help="train: one extra lerobot-train flag, as --overrides=--policy.x=1 (repeat for more)")
     p.add_argument("--euler-steps", type=lambda s: [int(x) for x in s.split(",")], default=[4, 10, 20])
     p.add_argument("--temperatures", type=lambda s: [float(x) for x in s.split(",")], default=[0.5, 0.8])
     p.add_argument("--num-drafts", type=int, default=8)
