@@ -512,10 +512,8 @@ def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict
     for name in variants:
         succ = [s for t in TASKS for s in per_task[t][name]["successes"]]
         flat[name] = succ
-        lo, hi = common.wilson_interval(sum(succ), len(succ))
-        modes[name] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
-                       "episodes": len(succ), "wall_s": sum(per_task[t][name]["wall_s"] for t in TASKS),
-                       "overrides": variants[name]}
+        modes[name] = sim_success.mode_row(succ, sum(per_task[t][name]["wall_s"] for t in TASKS),
+                                           overrides=variants[name])
         if "ar_chunks" in per_task[TASKS[0]][name]:  # ar: chunks whose invalid text ran a flow draft instead
             chunks = [c for t in TASKS for c in per_task[t][name]["ar_chunks"]]
             falls = [f for t in TASKS for f in per_task[t][name]["ar_fallbacks"]]
@@ -580,12 +578,10 @@ def pool_sim(base: dict, extra: dict) -> dict:
                                  "run the extra seeds with a --sim-start-seed past the first run's")
             per_task[t][n] = {"successes": a["successes"] + b["successes"], "seeds": a["seeds"] + b["seeds"],
                               "wall_s": a["wall_s"] + b["wall_s"]}
-    modes = {}
-    for n in names:
-        succ = [x for t in TASKS for x in per_task[t][n]["successes"]]
-        lo, hi = common.wilson_interval(sum(succ), len(succ))
-        modes[n] = {"success_rate": sum(succ) / len(succ), "ci95": [lo, hi], "successes": int(sum(succ)),
-                    "episodes": len(succ)}
+    import sim_success
+
+    modes = {n: sim_success.mode_row([x for t in TASKS for x in per_task[t][n]["successes"]],
+                                     sum(per_task[t][n]["wall_s"] for t in TASKS)) for n in names}
     res = {"modes": modes, "per_task": per_task,
            "seeds": sorted({x for t in TASKS for n in names for x in per_task[t][n]["seeds"]})}
     res["paired_differences"] = _all_paired(res)
@@ -797,18 +793,14 @@ def render_markdown(result: dict) -> str:
                              f"{r['successes']}/{r['episodes']}", fb])
         lines += [common.markdown_table(["steps", "variant", "success", "95% CI (Wilson)", "successes",
                                          "ar fallback"], rows), ""]
-        drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
-                 for step, s in result["sim"].items() for k, d in s["paired_differences"].items()]
-        lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+        lines += [_paired_table(result["sim"]), ""]
     if result.get("sim_pooled"):
         lines += ["## Simulation on more seeds (pooled: the episodes above plus a second run on later seeds)", ""]
         rows = [[step, mode, f"{100 * r['success_rate']:.0f}%", _ci([100 * x for x in r["ci95"]], 0),
                  f"{r['successes']}/{r['episodes']}"] for step, s in result["sim_pooled"].items()
                 for mode, r in s["modes"].items()]
         lines += [common.markdown_table(["steps", "variant", "success", "95% CI (Wilson)", "successes"], rows), ""]
-        drows = [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
-                 for step, s in result["sim_pooled"].items() for k, d in s["paired_differences"].items()]
-        lines += [common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"], drows), ""]
+        lines += [_paired_table(result["sim_pooled"]), ""]
     if result.get("smolvla"):
         lines += ["## SmolVLA baseline on the same data", "", f"Command: `{result['smolvla']['train_command']}`", "",
                   *smolvla_lines(result["smolvla"]), ""]
@@ -822,6 +814,13 @@ def render_markdown(result: dict) -> str:
                                           f"{r['drafts_per_chunk']:.2f}", f"{r['mean_vs_diffusion']:.2f}"]
                                          for k, r in lat["variants"].items()]), ""]
     return "\n".join(lines)
+
+
+def _paired_table(sims: dict) -> str:
+    """Every paired difference of every budget's sim results, one row each."""
+    return common.markdown_table(["steps", "paired difference", "points", "95% CI", "episodes"],
+                                 [[step, k, f"{d['points']:+.1f}", _ci(d["ci95_points"], 1), d["n"]]
+                                  for step, s in sims.items() for k, d in s["paired_differences"].items()])
 
 
 README_BEGIN, README_END = "<!-- VERIFICATION-SWEEP:BEGIN (benchmarks/verification_sweep.py report) -->", \
