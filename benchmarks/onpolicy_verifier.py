@@ -79,9 +79,23 @@ def expert_chunk(menv, raw_obs: np.ndarray, horizon: int) -> np.ndarray:
     return np.stack(actions)  # (H, A)
 
 
+def render_u8(menv, raw_obs: np.ndarray, image_size: int) -> np.ndarray:
+    """The policy's camera frame of the current state as the demo recorder stores it: (3, S, S) uint8."""
+    from lerobot_policy_advla.demo.metaworld_data import policy_image, to_uint8_hwc
+
+    pixels = menv._format_raw_obs(raw_obs)["pixels"]
+    return np.ascontiguousarray(to_uint8_hwc(policy_image(pixels, image_size)).transpose(2, 0, 1))
+
+
+def policy_batch(image_u8: np.ndarray, raw_obs: np.ndarray, task_desc: str) -> dict:
+    """One unnormalized observation batch (B = 1) in the recorded dataset's keys, for the policy's preprocessor."""
+    return {"observation.image": torch.from_numpy(image_u8).float()[None] / 255,
+            "observation.state": torch.from_numpy(raw_obs[:4]).float()[None], "task": [task_desc]}
+
+
 @torch.no_grad()
 def rollout(policy, pre, post, menv, task_desc: str, seed: int, args) -> tuple[list[dict], bool]:
-    from lerobot_policy_advla.demo.metaworld_data import _reset, policy_image, to_uint8_hwc
+    from lerobot_policy_advla.demo.metaworld_data import _reset
     from lerobot_policy_advla.verifier import draft_spread
 
     cfg, model = policy.config, policy.model
@@ -90,10 +104,7 @@ def rollout(policy, pre, post, menv, task_desc: str, seed: int, args) -> tuple[l
     gen = torch.Generator().manual_seed(seed)
     rows, success, step = [], False, 0
     while step < args.max_steps and not success:
-        pixels = menv._format_raw_obs(raw_obs)["pixels"]
-        image = torch.from_numpy(to_uint8_hwc(policy_image(pixels, args.image_size))).permute(2, 0, 1).float() / 255
-        batch = pre({"observation.image": image[None], "observation.state": torch.from_numpy(raw_obs[:4]).float()[None],
-                     "task": [task_desc]})
+        batch = pre(policy_batch(render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
         prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
         drafts = model.draft(prefix, M, noise=torch.randn(1, M, H, cfg.action_feature.shape[0], generator=gen))
         scores = model.verify(prefix, drafts)[0]  # (M,)

@@ -68,10 +68,54 @@ def load_with_head(checkpoint: Path, **overrides):
     return policy, pre, post
 
 
+def train_head(policy, pre, loader, *, steps: int, lr: float, desc: str) -> tuple[list[dict], list]:
+    """AdamW on the policy's trainable parameters (the head alone under `verify_head_only`) through the same
+    `policy.forward` lerobot-train calls: 50 warm-up steps, cosine decay to 0 at `steps`, grad-norm clip 1.
+    Returns the history (every 100 steps: mean loss_head and head_pair_acc) and the trained parameters."""
+    from tqdm import tqdm
+
+    params = policy.get_optim_params()
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / 50) * 0.5 * (1 + math.cos(
+        math.pi * min(i, steps) / steps)))
+    history, window, i = [], [], 0
+    bar = tqdm(total=steps, desc=desc, leave=False)
+    while i < steps:
+        for raw in loader:
+            loss, info = policy.forward(pre(raw))
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            sched.step()
+            window.append((info["loss_head"], info["head_pair_acc"]))
+            i += 1
+            bar.update(1)
+            if i % 100 == 0 or i == steps:
+                lh, acc = np.mean(window, axis=0)
+                history.append({"step": i, "loss_head": float(lh), "head_pair_acc": float(acc)})
+                bar.set_postfix(loss=f"{lh:.3f}", pair_acc=f"{acc:.3f}")
+                window = []
+            if i >= steps:
+                break
+    bar.close()
+    return history, params
+
+
+def save_head_checkpoint(policy, pre, post, dest: Path, source: Path) -> None:
+    """The policy with its trained head as a normal checkpoint (runs and fine-tunes like any other)."""
+    policy.config.verify_head_only = False
+    dest.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(dest)
+    pre.save_pretrained(dest)
+    post.save_pretrained(dest)
+    if (source / "train_config.json").exists():
+        shutil.copy(source / "train_config.json", dest / "train_config.json")
+
+
 def stage_head(out: Path, args) -> dict:
     """Train the head alone on each budget's checkpoint; saves <out>/verify_head/<step>/pretrained_model."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from tqdm import tqdm
 
     train_eps, _ = vs.episode_split()
     logs = {}
@@ -90,40 +134,10 @@ def stage_head(out: Path, args) -> dict:
                             delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]})
         loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=1,
                                              drop_last=True, generator=torch.Generator().manual_seed(args.seed))
-        params = policy.get_optim_params()
-        opt = torch.optim.AdamW(params, lr=args.head_lr, weight_decay=1e-4)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / 50) * 0.5 * (1 + math.cos(
-            math.pi * min(i, args.head_steps) / args.head_steps)))
-        history, window, t0, i = [], [], time.perf_counter(), 0
-        bar = tqdm(total=args.head_steps, desc=f"head @ {step}", leave=False)
-        while i < args.head_steps:
-            for raw in loader:
-                loss, info = policy.forward(pre(raw))
-                opt.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, 1.0)
-                opt.step()
-                sched.step()
-                window.append((info["loss_head"], info["head_pair_acc"]))
-                i += 1
-                bar.update(1)
-                if i % 100 == 0 or i == args.head_steps:
-                    lh, acc = np.mean(window, axis=0)
-                    history.append({"step": i, "loss_head": float(lh), "head_pair_acc": float(acc)})
-                    bar.set_postfix(loss=f"{lh:.3f}", pair_acc=f"{acc:.3f}")
-                    window = []
-                if i >= args.head_steps:
-                    break
-        bar.close()
-        policy.config.verify_head_only = False  # the saved checkpoint runs (and fine-tunes) normally
-        dest.mkdir(parents=True, exist_ok=True)
-        policy.save_pretrained(dest)
-        pre.save_pretrained(dest)
-        post.save_pretrained(dest)
-        for name in ("train_config.json",):
-            src = vs.checkpoint_dir(out, step) / name
-            if src.exists():
-                shutil.copy(src, dest / name)
+        t0 = time.perf_counter()
+        history, params = train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr,
+                                     desc=f"head @ {step}")
+        save_head_checkpoint(policy, pre, post, dest, vs.checkpoint_dir(out, step))
         logs[step] = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size,
                       "train_drafts": args.head_train_drafts, "wall_s": time.perf_counter() - t0, "history": history,
                       "trainable_params": sum(p.numel() for p in params)}

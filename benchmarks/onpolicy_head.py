@@ -1,0 +1,444 @@
+"""Issue 9: a verifier trained on the states the policy visits, with DAgger-style labels from the scripted expert.
+
+`onpolicy_verifier.py` measured that on policy-visited states the paper's verifier ranks the drafts no better than
+chance, while on the expert's own (held-out) states it ranks them well: the verifier is trained only on the
+demonstrations' state distribution, and success is decided off it. The fix tested here: the learned verification
+head (`verify_head=value`, trained alone with `verify_head_only`: backbone, expert and codec unchanged, so every
+variant below executes drafts of the *same* drafter) trained on the policy's own states, labelled by MetaWorld's
+scripted expert (the next H actions from that state; `onpolicy_verifier.expert_chunk`). The control is the same
+head, steps, batch, learning rate and seed trained on the demonstrations alone.
+
+    collect  roll the sweep checkpoint out on *training* seeds (--collect-seed, never the evaluation seeds 1000..);
+             every --label-every steps store the policy's input (image as recorded, state, task) and the expert's
+             label chunk; executed: the verified draft on even seeds, the first draft on odd ones
+    train    two heads on that checkpoint: `demos` (the sweep's training episodes) and `dagger` (the same episodes
+             and the collected states, --onpolicy-share of every batch)
+    rank     on the evaluation seeds' policy-visited states (executing the dagger head's pick): chosen - random of
+             the paper's perplexity, the demos head and the dagger head on the same drafts, mean of drafts, oracle
+    sim      MetaWorld success of `adv` selecting by each head alone (`verify_lm=false`: no LM pass) through LeRobot's
+             eval_policy on the sweep's (task, seed) episodes (its `sim` protocol, fast renderer)
+    report   the sim rows beside the stored `adv` / `diffusion` / draft-mean rows of the same 80 episodes (the sweep's
+             seeds 1000-1004 and sweep_seeds' 1005-1019), paired by (task, seed); benchmarks/results/onpolicy_head.*
+
+    python benchmarks/onpolicy_head.py collect|train|rank|sim|report [--steps 1200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import onpolicy_verifier as ov  # noqa: E402
+import verification_sweep as vs  # noqa: E402
+import verify_extensions as ve  # noqa: E402
+
+HEADS = ("demos", "dagger")
+HEAD_VARIANT = {"inference_mode": "adv", "verify_lm": False, "verify_head_weight": 1.0}  # select by the head alone
+
+
+def work_dir(args) -> Path:
+    return args.out / "onpolicy_head" / f"{args.steps:06d}"
+
+
+def head_checkpoint(args, name: str) -> Path:
+    return work_dir(args) / name / "pretrained_model"
+
+
+# ---- collect: policy-visited states with the expert's labels -------------------------------------------------
+
+
+@torch.no_grad()
+def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *, verified: bool) -> tuple[list, bool]:
+    """One rollout of the policy; every `label_every` steps (image, state, expert label chunk (H, A) raw)."""
+    from lerobot_policy_advla.demo.metaworld_data import _reset
+
+    cfg, model = policy.config, policy.model
+    H, A = cfg.chunk_size, cfg.action_feature.shape[0]
+    raw_obs = _reset(menv, seed)
+    gen = torch.Generator().manual_seed(seed)
+    samples, queue, success, step = [], [], False, 0
+    while step < args.max_steps and not success:
+        image = ov.render_u8(menv, raw_obs, args.image_size) if (not queue or step % args.label_every == 0) else None
+        if step % args.label_every == 0:
+            samples.append({"image": image, "state": raw_obs[:4].astype(np.float32), "step": step,
+                            "label": ov.expert_chunk(menv, raw_obs, H).astype(np.float32)})
+        if not queue:
+            batch = pre(ov.policy_batch(image, raw_obs, task_desc))
+            prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+            drafts = model.draft(prefix, args.num_drafts, noise=torch.randn(1, args.num_drafts, H, A, generator=gen))
+            idx = int(model.verify(prefix, drafts)[0].argmax()) if verified else 0
+            queue = list(post(drafts[0]).numpy()[idx][: cfg.n_action_steps])
+        raw_obs, _, _, _, info = menv._env.step(np.clip(queue.pop(0), -1, 1).astype(np.float32))
+        step += 1
+        success = bool(info["success"])
+    return samples, success
+
+
+def stage_collect(args) -> dict:
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.policies.factory import make_pre_post_processors
+    from tqdm import tqdm
+    from verifier import load_policy
+
+    from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
+
+    if args.collect_seed < args.eval_seed + args.eval_episodes and args.collect_seed + args.collect_episodes > args.eval_seed:
+        raise SystemExit(f"--collect-seed {args.collect_seed}..{args.collect_seed + args.collect_episodes - 1} "
+                         f"overlaps the evaluation seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}")
+    ckpt = vs.checkpoint_dir(args.out, args.steps)
+    policy, pre = load_policy(ckpt, "cpu")
+    _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    rec: dict[str, list] = {k: [] for k in ("image", "state", "label", "step", "task", "episode")}
+    episodes, t0 = [], time.perf_counter()
+    bar = tqdm(total=len(vs.TASKS) * args.collect_episodes, desc="collect")
+    for task in vs.TASKS:
+        menv = _make_recording_env(task)
+        if not ov.restore_is_exact(menv, args.collect_seed, policy.config.chunk_size):
+            raise RuntimeError(f"{task}: labelling twice from one state gave two chunks; the snapshot misses state")
+        for seed in range(args.collect_seed, args.collect_seed + args.collect_episodes):
+            samples, ok = collect_episode(policy, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args,
+                                          verified=seed % 2 == 0)
+            for s in samples:
+                for k in ("image", "state", "label", "step"):
+                    rec[k].append(s[k])
+                rec["task"].append(TASK_DESCRIPTIONS[task])
+                rec["episode"].append(len(episodes))
+            episodes.append({"task": task, "seed": seed, "success": ok, "samples": len(samples)})
+            bar.update(1)
+        menv.close()
+    bar.close()
+    path = work_dir(args) / "onpolicy.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **{k: np.asarray(v) for k, v in rec.items()})
+    summary = {"checkpoint": str(ckpt), "samples": len(rec["step"]), "episodes": episodes,
+               "successes": sum(e["success"] for e in episodes), "label_every": args.label_every,
+               "seeds": [args.collect_seed, args.collect_seed + args.collect_episodes - 1],
+               "seconds": time.perf_counter() - t0}
+    common.write_json(path.with_suffix(".json"), summary)
+    print(f"collected {summary['samples']} labelled states from {len(episodes)} episodes "
+          f"({summary['successes']} solved) in {summary['seconds']:.0f} s", flush=True)
+    return summary
+
+
+# ---- train: the two heads ------------------------------------------------------------------------------------
+
+
+class OnPolicyStates(torch.utils.data.Dataset):
+    """The collected states in the recorded dataset's keys (the label chunk is the `action`, never padded)."""
+
+    def __init__(self, path: Path):
+        a = np.load(path)
+        self.image, self.state, self.label, self.task = a["image"], a["state"], a["label"], a["task"]
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def __getitem__(self, i: int) -> dict:
+        return {"observation.image": torch.from_numpy(self.image[i]).float() / 255,
+                "observation.state": torch.from_numpy(self.state[i]), "action": torch.from_numpy(self.label[i]),
+                "action_is_pad": torch.zeros(len(self.label[i]), dtype=torch.bool), "task": str(self.task[i])}
+
+
+class Keys(torch.utils.data.Dataset):
+    """A LeRobotDataset restricted to the keys both sources share (one collate for the mixture)."""
+
+    KEYS = ("observation.image", "observation.state", "action", "action_is_pad", "task")
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict:
+        item = self.ds[i]
+        return {k: item[k] for k in self.KEYS}
+
+
+def mixture_loader(parts: list, shares: list[float], *, batch_size: int, num_samples: int, seed: int):
+    """Batches drawn with replacement, each part at its share of the samples (uniform within a part)."""
+    data = torch.utils.data.ConcatDataset(parts)
+    weights = torch.cat([torch.full((len(p),), s / len(p), dtype=torch.double) for p, s in zip(parts, shares, strict=True)])
+    sampler = torch.utils.data.WeightedRandomSampler(weights, num_samples, replacement=True,
+                                                     generator=torch.Generator().manual_seed(seed))
+    return torch.utils.data.DataLoader(data, batch_size=batch_size, sampler=sampler, num_workers=1, drop_last=True)
+
+
+def stage_train(args) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    train_eps, _ = vs.episode_split()
+    ckpt = vs.checkpoint_dir(args.out, args.steps)
+    logs = {}
+    for name in args.heads:
+        dest = head_checkpoint(args, name)
+        if dest.exists():
+            logs[name] = json.loads((dest.parent / "train_log.json").read_text())
+            continue
+        torch.manual_seed(args.seed)
+        policy, pre, post = ve.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
+        policy.train()
+        fps = LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps).fps
+        demos = Keys(LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps,
+                                    delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]}))
+        parts, shares = [demos], [1.0]
+        if name == "dagger":
+            parts, shares = [demos, OnPolicyStates(work_dir(args) / "onpolicy.npz")], [1 - args.onpolicy_share,
+                                                                                         args.onpolicy_share]
+        loader = mixture_loader(parts, shares, batch_size=args.batch_size, num_samples=args.head_steps * args.batch_size,
+                                seed=args.seed)
+        t0 = time.perf_counter()
+        history, params = ve.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head {name}")
+        ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+        logs[name] = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size,
+                      "train_drafts": args.head_train_drafts, "sources": [type(p).__name__ for p in parts],
+                      "shares": shares, "wall_s": time.perf_counter() - t0, "history": history,
+                      "trainable_params": sum(p.numel() for p in params)}
+        common.write_json(dest.parent / "train_log.json", logs[name])
+        print(f"head {name}: pair acc {history[-1]['head_pair_acc']:.3f} after {args.head_steps} steps "
+              f"({logs[name]['wall_s']:.0f} s)", flush=True)
+    return logs
+
+
+def same_drafter(a, b) -> None:
+    """Every weight outside the heads is identical (the head was trained alone), else the comparison is void."""
+    sa, sb = a.state_dict(), b.state_dict()
+    bad = [k for k in sa if not k.startswith("model.verify_head.") and not torch.equal(sa[k], sb[k])]
+    if bad:
+        raise RuntimeError(f"{len(bad)} non-head weights differ between the head checkpoints, e.g. {bad[:3]}")
+
+
+# ---- rank: the rules on the policy's own states ----------------------------------------------------------------
+
+
+@torch.no_grad()
+def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -> tuple[list[dict], bool]:
+    """At every chunk boundary: the same M drafts scored by perplexity and by both heads; errors vs the expert."""
+    from lerobot_policy_advla.demo.metaworld_data import _reset
+
+    dag = pols["dagger"]
+    cfg, model = dag.config, dag.model
+    H, A, M = cfg.chunk_size, cfg.action_feature.shape[0], args.num_drafts
+    raw_obs = _reset(menv, seed)
+    gen = torch.Generator().manual_seed(seed)
+    rows, success, step = [], False, 0
+    while step < args.max_steps and not success:
+        batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
+        ids = dag._prompt(batch)
+        prefixes = {n: p.model.prefill(p._images(batch), *ids) for n, p in pols.items()}
+        drafts = model.draft(prefixes["dagger"], M, noise=torch.randn(1, M, H, A, generator=gen))  # (1, M, H, A)
+        scores = {"perplexity (paper)": model.verify(prefixes["dagger"], drafts)[0]}
+        for n, p in pols.items():
+            scores[f"head {n}"] = -p.model.verify_head(drafts, prefixes[n].head_context)[0]
+        raw = post(drafts[0]).numpy()  # (M, H, A)
+        label = ov.expert_chunk(menv, raw_obs, H)
+        err = ((raw - label[None]) ** 2).mean((1, 2))  # (M,)
+        row = {"random": float(err.mean()), "oracle": float(err.min()), "step": step,
+               "mean": float(((raw.mean(0) - label) ** 2).mean())}
+        for n, s in scores.items():
+            row[n] = float(err[int(s.argmax())])
+            row[f"rho {n}"] = ov._spearman(s.numpy(), -err)
+        rows.append(row)
+        for a in raw[int(scores[f"head {args.follow}"].argmax())][: cfg.n_action_steps]:
+            raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
+            step += 1
+            if info["success"]:
+                success = True
+                break
+    return rows, success
+
+
+RANK_RULES = ("perplexity (paper)", "head demos", "head dagger")
+
+
+def stage_rank(args) -> dict:
+    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.policies.factory import make_pre_post_processors
+    from tqdm import tqdm
+    from verifier import load_policy
+
+    from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
+
+    info = common.machine_info("cpu")
+    pols, pre = {}, None
+    for name in HEADS:
+        pols[name], p = load_policy(head_checkpoint(args, name), "cpu")
+        pre = pre or p
+    same_drafter(pols["demos"], pols["dagger"])
+    _, post = make_pre_post_processors(pols["dagger"].config, pretrained_path=str(head_checkpoint(args, "dagger")))
+    rows, episodes, t0 = [], [], time.perf_counter()
+    bar = tqdm(total=len(vs.TASKS) * args.eval_episodes, desc="rank")
+    for task in vs.TASKS:
+        menv = _make_recording_env(task)
+        for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes):
+            r, ok = rank_episode(pols, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args)
+            rows += [{**x, "episode": len(episodes)} for x in r]
+            episodes.append({"task": task, "seed": seed, "success": ok, "chunks": len(r)})
+            bar.update(1)
+        menv.close()
+    bar.close()
+    a = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    rules = {}
+    for n in RANK_RULES:
+        d = a[n] - a["random"]
+        rules[n] = {"mse": float(a[n].mean()), "minus_random": float(d.mean()),
+                    "ci95_episodes": vs.cluster_ci(d, a["episode"]),
+                    "mean_minus_chosen": float((a["mean"] - a[n]).mean()),
+                    "mean_minus_chosen_ci95": vs.cluster_ci(a["mean"] - a[n], a["episode"]),
+                    "rank_corr_score_vs_minus_error": float(np.nanmean(a[f"rho {n}"]))}
+    d = a["head dagger"] - a["head demos"]
+    summary = {"follow": f"head {args.follow}", "chunks": len(rows), "episodes": episodes,
+               "successes": sum(e["success"] for e in episodes), "seconds": time.perf_counter() - t0,
+               "mse": {k: float(a[k].mean()) for k in ("random", "mean", "oracle")}, "rules": rules,
+               "dagger_minus_demos": {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, a["episode"])},
+               "machine": common.finish_machine_info(info)}
+    common.write_json(work_dir(args) / "rank.json", summary)
+    print(json.dumps({k: summary[k] for k in ("successes", "chunks", "rules", "dagger_minus_demos")}, indent=1),
+          flush=True)
+    return summary
+
+
+# ---- sim and report ----------------------------------------------------------------------------------------
+
+
+def stage_sim(args) -> None:
+    for name in args.heads:
+        path = work_dir(args) / f"sim_{name}.json"
+        if path.exists():
+            continue
+        t0 = time.perf_counter()
+        sim_args = argparse.Namespace(sim_episodes=args.eval_episodes, sim_start_seed=args.eval_seed,
+                                      sim_max_steps=args.max_steps)
+        res = vs.evaluate_variants(head_checkpoint(args, name), {f"head {name}": HEAD_VARIANT}, sim_args)
+        common.write_json(path, res)
+        m = res["modes"][f"head {name}"]
+        print(f"sim head {name}: {m['successes']}/{m['episodes']} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def by_seed(results: list[dict]) -> dict[str, dict[str, dict[int, bool]]]:
+    """variant -> task -> seed -> success, over several sim JSONs of the same checkpoint's drafter; a (task, seed)
+    that two files both ran for one variant is refused (it would be counted twice)."""
+    table: dict[str, dict[str, dict[int, bool]]] = {}
+    for res in results:
+        for task, variants in res["per_task"].items():
+            for name, r in variants.items():
+                cell = table.setdefault(name, {}).setdefault(task, {})
+                for seed, ok in zip(r["seeds"], r["successes"], strict=True):
+                    if seed in cell:
+                        raise ValueError(f"{name} / {task} / seed {seed} is in two sim files")
+                    cell[seed] = bool(ok)
+    return table
+
+
+def paired_rows(table: dict, names: list[str]) -> tuple[dict, dict]:
+    """Success rows and the paired differences of every name against `diffusion` and `adv`, over the (task, seed)
+    episodes every name ran (the intersection; its size is in every row)."""
+    import sim_success
+
+    keys = sorted(set.intersection(*[{(t, s) for t, c in table[n].items() for s in c} for n in names]))
+    flat = {n: [table[n][t][s] for t, s in keys] for n in names}
+    rows = {n: sim_success.mode_row(flat[n], float("nan")) for n in names}
+    diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
+             for a in names for b in ("diffusion", "adv") if b in names and a != b and a != "diffusion"}
+    return rows, diffs
+
+
+def stage_report(args) -> dict:
+    work = work_dir(args)
+    stored = [args.out / "sim" / f"{args.steps:06d}.json", *(p / "sim" / f"{args.steps:06d}.json" for p in args.pool)]
+    sims = [json.loads(p.read_text()) for p in stored if p.exists()]
+    sims += [json.loads((work / f"sim_{n}.json").read_text()) for n in HEADS if (work / f"sim_{n}.json").exists()]
+    table = by_seed(sims)
+    names = [n for n in ("adv", "diffusion", "adv_draft_mean", *(f"head {h}" for h in HEADS)) if n in table]
+    rows, diffs = paired_rows(table, names)
+    result = {"benchmark": "onpolicy_head", "steps": args.steps, "sim_files": [str(p) for p in stored],
+              "collect": json.loads((work / "onpolicy.json").read_text()),
+              "head_training": {n: json.loads((work / n / "train_log.json").read_text()) for n in HEADS},
+              "rank": json.loads((work / "rank.json").read_text()) if (work / "rank.json").exists() else None,
+              "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv])}
+    common.write_outputs(common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}", result, render_markdown(result))
+    return result
+
+
+def render_markdown(r: dict) -> str:
+    ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
+    c, lines = r["collect"], []
+    lines += [f"# A verification head trained on policy-visited states (checkpoint at {r['steps']} steps)", "",
+              f"Command: `{r['command']}`", "",
+              f"Collected: {c['samples']} states from {len(c['episodes'])} policy rollouts on training seeds "
+              f"{c['seeds'][0]}-{c['seeds'][1]} ({c['successes']} solved), labelled every {c['label_every']} steps by "
+              "the scripted expert. Heads trained alone (drafter unchanged): " + "; ".join(
+                  f"`{n}` {h['steps']} steps, pair accuracy {h['history'][-1]['head_pair_acc']:.3f}"
+                  for n, h in r["head_training"].items()), ""]
+    if r["rank"]:
+        k = r["rank"]
+        lines += [f"## Ranking on the evaluation seeds' policy-visited states ({len(k['episodes'])} episodes, "
+                  f"{k['chunks']} chunks, executing the {k['follow']}'s pick; raw units, 95% CI over episodes)", "",
+                  common.markdown_table(["rule", "MSE", "chosen - random", "mean of drafts - chosen", "rank corr."], [
+                      [n, f"{x['mse']:.4f}", ci(x["minus_random"], x["ci95_episodes"]),
+                       ci(x["mean_minus_chosen"], x["mean_minus_chosen_ci95"]),
+                       f"{x['rank_corr_score_vs_minus_error']:+.3f}"] for n, x in k["rules"].items()]), "",
+                  f"Random draft {k['mse']['random']:.4f}, mean of drafts {k['mse']['mean']:.4f}, oracle "
+                  f"{k['mse']['oracle']:.4f}. Dagger head minus demos head: "
+                  + ci(k["dagger_minus_demos"]["mean"], k["dagger_minus_demos"]["ci95_episodes"]) + ".", ""]
+    s = r["sim"]
+    lines += ["## MetaWorld success on the same (task, seed) episodes", "",
+              common.markdown_table(["variant", "success", "95% Wilson"], [
+                  [n, f"{m['successes']}/{m['episodes']}", f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"]
+                  for n, m in s["modes"].items()]), "",
+              common.markdown_table(["paired difference", "points", "95% CI"], [
+                  [n, f"{d['points']:+.1f}", f"[{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"]
+                  for n, d in s["paired_differences"].items()]), ""]
+    return "\n".join(lines)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["collect", "train", "rank", "sim", "report"])
+    p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
+    p.add_argument("--pool", type=Path, nargs="*", default=[Path("outputs/sweep_seeds")],
+                   help="report: other sweep folders whose sim/ holds this budget on more seeds")
+    p.add_argument("--steps", type=int, default=1200, help="the sweep checkpoint (training budget)")
+    p.add_argument("--heads", nargs="+", choices=HEADS, default=list(HEADS))
+    p.add_argument("--collect-seed", type=int, default=2000)
+    p.add_argument("--collect-episodes", type=int, default=10, help="per task")
+    p.add_argument("--label-every", type=int, default=2)
+    p.add_argument("--eval-seed", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int, default=20, help="per task (the sweep's 5 + sweep_seeds' 15)")
+    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--num-drafts", type=int, default=8)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--head-steps", type=int, default=800)
+    p.add_argument("--head-lr", type=float, default=1e-3)
+    p.add_argument("--head-train-drafts", type=int, default=8)
+    p.add_argument("--onpolicy-share", type=float, default=0.5)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--follow", choices=HEADS, default="dagger", help="rank: whose pick is executed")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING)
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    {"collect": stage_collect, "train": stage_train, "rank": stage_rank, "sim": stage_sim,
+     "report": stage_report}[args.stage](args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
