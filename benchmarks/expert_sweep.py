@@ -89,7 +89,7 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
     policy, pre = load_policy(checkpoint, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     cfg, model = policy.config, policy.model
-    default_steps, default_selection = cfg.num_steps, cfg.selection
+    default_selection = cfg.selection
     gen = torch.Generator().manual_seed(seed)
     rows: dict[str, list] = {}
     cfg.selection = "argmin"
@@ -100,9 +100,9 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
             prefix = model.prefill(policy._images(b), *policy._prompt(b))
             noise = torch.randn(target.shape[0], num_drafts, *target.shape[1:], generator=gen)
             for sname, s in settings.items():
-                cfg.num_steps = s.get("num_steps", default_steps)
                 drafts, conf = model.draft_with_confidence(cfg.drafter, prefix, num_drafts,
-                                                           noise=noise * s.get("temperature", 1.0))
+                                                           noise=noise * s.get("temperature", 1.0),
+                                                           num_steps=s.get("num_steps"))
                 chunks = {"adv (paper argmin)": model._verify_and_select(prefix, drafts, confidence=conf).actions,
                           "diffusion": drafts[:, 0], "draft_mean": drafts.mean(1)}
                 for rname, chunk in chunks.items():
@@ -110,7 +110,7 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
                 if spreads is not None:
                     spreads.setdefault(sname, []).append(draft_spread(drafts))
     finally:
-        cfg.num_steps, cfg.selection = default_steps, default_selection
+        cfg.selection = default_selection
     if spreads is not None:
         spreads.update({k: torch.cat(v).numpy() for k, v in spreads.items()})
     return {k: torch.cat(v).numpy() for k, v in rows.items()}

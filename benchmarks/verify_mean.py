@@ -51,7 +51,7 @@ def measure_budget(sweep: Path, step: int, args) -> dict[str, np.ndarray]:
     model, cfg = policy.model, policy.config
     batches = vs.load_heldout_batches(sweep, cfg.chunk_size, args.max_frames, args.batch_size)
     rec: dict[str, list] = {"errors": [], "scores": [], "episode": []}
-    start, steps = 0, cfg.num_steps
+    start = 0
     for raw, batch, prefix in vs.heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B = target.shape[0]
@@ -59,12 +59,9 @@ def measure_budget(sweep: Path, step: int, args) -> dict[str, np.ndarray]:
         if not np.array_equal(stored["episode"][start:start + B], raw["episode_index"].numpy()):
             raise RuntimeError(f"held-out frames differ from the stored ones at budget {step}: rerun its heldout stage")
         start += B
-        cfg.num_steps = 1
-        try:  # one Euler step from pure noise: x_0 = x_1 - v(x_1, 1) ~ E[a | obs] whatever x_1
-            one = model.draft(prefix, 1, noise=torch.randn(B, 1, *drafts.shape[2:],
-                                                            generator=torch.Generator().manual_seed(start)))
-        finally:
-            cfg.num_steps = steps
+        # one Euler step from pure noise: x_0 = x_1 - v(x_1, 1) ~ E[a | obs] whatever x_1
+        one = model.draft(prefix, 1, num_steps=1, noise=torch.randn(B, 1, *drafts.shape[2:],
+                                                                     generator=torch.Generator().manual_seed(start)))
         cand = torch.cat([drafts, drafts.mean(1, keepdim=True), one], dim=1)  # (B, M + 2, H, A)
         rec["scores"].append(model.verify(prefix, cand).numpy())
         rec["errors"].append(chunk_error(cand, target, is_pad).numpy())

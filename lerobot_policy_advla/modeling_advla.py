@@ -476,14 +476,16 @@ class ADVLAModel(nn.Module):
         return prev[:, :d] if d > 0 else None
 
     def draft_with(self, drafter: str, prefix: Prefix, num_drafts: int, *, noise: Tensor | None = None,
-                   generator: torch.Generator | None = None, **rtc_kwargs) -> Tensor:
+                   generator: torch.Generator | None = None, num_steps: int | None = None, **rtc_kwargs) -> Tensor:
         """Drafts of `drafter` (flow | masked | both), (B, M, H, A) (`draft_with_confidence` without confidence)."""
         return self.draft_with_confidence(drafter, prefix, num_drafts, noise=noise, generator=generator,
-                                          **rtc_kwargs)[0]
+                                          num_steps=num_steps, **rtc_kwargs)[0]
 
     def draft_with_confidence(self, drafter: str, prefix: Prefix, num_drafts: int, *, noise: Tensor | None = None,
-                              generator: torch.Generator | None = None, **rtc_kwargs) -> tuple[Tensor, Tensor]:
+                              generator: torch.Generator | None = None, num_steps: int | None = None,
+                              **rtc_kwargs) -> tuple[Tensor, Tensor]:
         """Drafts of `drafter` (flow | masked | both), (B, M, H, A), and each draft's own confidence (B, M).
+        `num_steps`: the flow drafts' Euler steps (None: `config.num_steps`; the masked drafter ignores it).
 
         ``both``: the first `draft_split(M)[0]` drafts are flow (from noise[:, :M_flow] when given), the rest
         masked. RTC guides the flow drafts (`draft`) and fixes the masked drafts' first steps (`rtc_fixed_steps`).
@@ -495,7 +497,7 @@ class ADVLAModel(nn.Module):
         parts, conf = [], []
         if n_flow:
             parts.append(self.draft(prefix, n_flow, noise=None if noise is None else noise[:, :n_flow],
-                                    generator=generator, **rtc_kwargs))
+                                    generator=generator, num_steps=num_steps, **rtc_kwargs))
             conf.append(torch.full((B, n_flow), float("nan"), device=prefix.pad_mask.device))
         if n_masked:
             drafts, confidence = self.masked_drafts(prefix, n_masked, generator=generator,
@@ -513,11 +515,14 @@ class ADVLAModel(nn.Module):
         *,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        num_steps: int | None = None,
         inference_delay: int | None = None,
         prev_chunk_left_over: Tensor | None = None,
         execution_horizon: int | None = None,
     ) -> Tensor:
         """M flow-matching drafts per sample in one batch: (B, M, H, A). noise (B, M, H, A) makes it exact.
+        `num_steps` Euler steps from noise (None: `config.num_steps`); 1 step lands on the expert's estimate of
+        E[a | obs] from any noise (docs/verification.md).
 
         With RTC enabled (`rtc_enabled()`) and a `prev_chunk_left_over`, every one of the M drafts is guided
         towards that leftover (LeRobot's `RTCProcessor` inside `euler_integrate`); verification then ranks the
@@ -530,10 +535,13 @@ class ADVLAModel(nn.Module):
         guided = self.rtc_enabled() and prev_chunk_left_over is not None
         if guided:
             prev_chunk_left_over = self.rtc_prefix(prev_chunk_left_over, B, num_drafts, x1)  # (B*M, T', A)
+        steps = self.config.num_steps if num_steps is None else num_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"num_steps must be an integer >= 1 (Euler steps from noise); got {steps!r}.")
         x0 = fm.euler_integrate(
             lambda x_t, t: self.expert(x_t, t, prefix.context),
             x1,
-            self.config.num_steps,
+            steps,
             rtc_processor=self.rtc_processor,
             rtc_enabled=guided,
             inference_delay=inference_delay,

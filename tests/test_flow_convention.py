@@ -38,14 +38,13 @@ def test_a_memorized_chunk_is_reached_in_one_euler_step_and_a_mirrored_sampler_m
     no_motion = target.pow(2).mean().item()  # the error of predicting zeros: the scale of the signal
 
     def drafts(steps: int, mirrored: bool = False) -> torch.Tensor:
-        cfg.num_steps = steps
         expert = model.expert.forward
         if mirrored:  # the mutation: the sampler hands the expert the paper's tau = 1 - t
             model.expert.forward = lambda x, t, ctx: expert(x, 1 - t, ctx)
         try:
             with torch.no_grad():
                 prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
-                return model.draft(prefix, 8, noise=noise)  # (B, 8, H, A)
+                return model.draft(prefix, 8, noise=noise, num_steps=steps)  # (B, 8, H, A)
         finally:
             model.expert.forward = expert
 

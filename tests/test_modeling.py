@@ -528,3 +528,36 @@ def test_bad_inputs_raise_clear_errors():
     policy = ADVLAPolicy(cfg)
     with pytest.raises(KeyError, match="observation.language.tokens"):
         policy.forward(good)
+
+
+@torch.no_grad()
+def test_draft_num_steps_argument_overrides_config_steps_without_touching_config():
+    """`draft(num_steps=k)` integrates k Euler steps (the drafts equal those of `config.num_steps = k`) and leaves
+    the config as it was; an argument the drafter ignored would give the config's steps' drafts (checked apart).
+    Bad step counts are refused instead of silently integrating zero steps (returning the noise)."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = ADVLAPolicy(cfg).eval()
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    model = policy.model
+    randomize_expert(model.expert)  # the zero-init expert returns its noise whatever the steps
+    prefix = model.prefill(*_inputs(policy, pre(raw_batch(2, cfg.chunk_size, seed=1))))
+    noise = _noise(cfg, 2, 3, seed=4)
+    default = cfg.num_steps
+    assert default != 1
+    by_config = model.draft(prefix, 3, noise=noise)  # (B, M, H, A) at config.num_steps
+    one = model.draft(prefix, 3, noise=noise, num_steps=1)
+    assert cfg.num_steps == default
+    cfg.num_steps = 1
+    try:
+        one_by_config = model.draft(prefix, 3, noise=noise)
+    finally:
+        cfg.num_steps = default
+    assert torch.equal(one, one_by_config)
+    gap = float((one - by_config).abs().max())
+    assert gap > 1e-2, f"1 and {default} Euler steps should differ on a randomized expert (max |diff| {gap:.1e})"
+    both = model.draft_with_confidence("flow", prefix, 3, noise=noise, num_steps=1)[0]
+    assert torch.equal(both, one)
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="num_steps must be an integer >= 1"):
+            model.draft(prefix, 1, noise=noise[:, :1], num_steps=bad)

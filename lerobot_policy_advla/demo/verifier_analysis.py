@@ -146,7 +146,7 @@ def analyze_verifier(
                                       batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
     one_gen = torch.Generator().manual_seed(seed + 1)  # its own stream: the M drafts stay those of earlier reports
-    model, cfg = policy.model, policy.config
+    model = policy.model
     ppl_rows, err_rows, chosen, mean_err, one_err = [], [], [], [], []
     for batch in batches:
         images = policy._images(batch)
@@ -158,11 +158,8 @@ def analyze_verifier(
         def mse(chunks: torch.Tensor) -> torch.Tensor:  # (B, K, H, A) -> (B, K)
             return ((chunks - target).pow(2) * valid).sum((2, 3)) / (valid.sum((2, 3)) * target.shape[-1])
 
-        steps, cfg.num_steps = cfg.num_steps, 1
-        try:  # one Euler step from noise, the same prefix the drafts had
-            one = model.draft(model.prefill(images, ids, mask), 1, generator=one_gen)  # (B, 1, H, A)
-        finally:
-            cfg.num_steps = steps
+        # one Euler step from noise, the same prefix the drafts had
+        one = model.draft(model.prefill(images, ids, mask), 1, num_steps=1, generator=one_gen)  # (B, 1, H, A)
         ppl_rows += torch.exp(-out.scores).tolist()
         err_rows += mse(out.drafts).tolist()
         chosen += out.chosen.tolist()
