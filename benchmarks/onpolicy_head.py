@@ -364,20 +364,54 @@ def stage_report(args) -> dict:
     table = by_seed(sims)
     names = [n for n in ("adv", "diffusion", "adv_draft_mean", *(f"head {h}" for h in HEADS)) if n in table]
     rows, diffs = paired_rows(table, names)
+    info = common.machine_info("cpu")
     result = {"benchmark": "onpolicy_head", "steps": args.steps, "sim_files": [str(p) for p in stored],
               "collect": json.loads((work / "onpolicy.json").read_text()),
               "head_training": {n: json.loads((work / n / "train_log.json").read_text()) for n in HEADS},
               "rank": json.loads((work / "rank.json").read_text()) if (work / "rank.json").exists() else None,
-              "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv])}
-    common.write_outputs(common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}", result, render_markdown(result))
+              "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv]),
+              "machine": common.finish_machine_info(info)}
+    stem = common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
+    common.write_outputs(stem, result, render_markdown(result))
+    plot(result, stem.with_suffix(".png"))
     return result
+
+
+def plot(r: dict, path: Path) -> None:
+    """Left: success per variant (Wilson 95%); right: chosen - random on policy-visited states per rule."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    modes = r["sim"]["modes"]
+    rates = [100 * m["success_rate"] for m in modes.values()]
+    err = [[rt - 100 * m["ci95"][0] for rt, m in zip(rates, modes.values())],
+           [100 * m["ci95"][1] - rt for rt, m in zip(rates, modes.values())]]
+    axes[0].bar(list(modes), rates, yerr=err, capsize=4, color="tab:blue")
+    n = next(iter(modes.values()))["episodes"]
+    axes[0].set(ylabel="success %", title=f"MetaWorld success, {n} paired episodes ({r['steps']} steps)")
+    axes[0].tick_params(axis="x", rotation=20)
+    if r["rank"]:
+        rules = r["rank"]["rules"]
+        y = [x["minus_random"] for x in rules.values()]
+        yerr = [[v - x["ci95_episodes"][0] for v, x in zip(y, rules.values())],
+                [x["ci95_episodes"][1] - v for v, x in zip(y, rules.values())]]
+        axes[1].bar(list(rules), y, yerr=yerr, capsize=4, color="tab:orange")
+        axes[1].axhline(0, color="k", lw=0.8)
+        axes[1].set(ylabel="chosen - random MSE (raw; < 0: selection helps)",
+                    title="ranking on policy-visited states (episode CI)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def render_markdown(r: dict) -> str:
     ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
     c, lines = r["collect"], []
     lines += [f"# A verification head trained on policy-visited states (checkpoint at {r['steps']} steps)", "",
-              f"Command: `{r['command']}`", "",
+              f"Command: `{r['command']}`", "", f"Machine: {common.machine_line(r['machine'])}.", "",
               f"Collected: {c['samples']} states from {len(c['episodes'])} policy rollouts on training seeds "
               f"{c['seeds'][0]}-{c['seeds'][1]} ({c['successes']} solved), labelled every {c['label_every']} steps by "
               "the scripted expert. Heads trained alone (drafter unchanged): " + "; ".join(
