@@ -12,9 +12,10 @@ head, steps, batch, learning rate and seed trained on the demonstrations alone.
              every --label-every steps store the policy's input (image as recorded, state, task) and the expert's
              label chunk; executed: the verified draft on even seeds, the first draft on odd ones
     train    two heads on that checkpoint: `demos` (the sweep's training episodes) and `dagger` (the same episodes
-             and the collected states, --onpolicy-share of every batch)
+             and the collected states, --onpolicy-share of every batch); and `consensus`, the head untrained: its
+             output layer starts at zero, so it scores by its consensus prior alone (the most central draft, no VLM)
     rank     on the evaluation seeds' policy-visited states (executing the dagger head's pick): chosen - random of
-             the paper's perplexity, the demos head and the dagger head on the same drafts, mean of drafts, oracle
+             the paper's perplexity and the three heads on the same drafts, mean of drafts, oracle
     sim      MetaWorld success of `adv` selecting by each head alone (`verify_lm=false`: no LM pass) through LeRobot's
              eval_policy on the sweep's (task, seed) episodes (its `sim` protocol, fast renderer)
     report   the sim rows beside the stored `adv` / `diffusion` / draft-mean rows of the same 80 episodes (the sweep's
@@ -45,7 +46,7 @@ import onpolicy_verifier as ov  # noqa: E402
 import verification_sweep as vs  # noqa: E402
 import verify_extensions as ve  # noqa: E402
 
-HEADS = ("demos", "dagger")
+HEADS = ("consensus", "demos", "dagger")  # consensus: an untrained head, i.e. its prior alone (the most central draft)
 HEAD_VARIANT = {"inference_mode": "adv", "verify_lm": False, "verify_head_weight": 1.0}  # select by the head alone
 
 
@@ -190,6 +191,11 @@ def stage_train(args) -> dict:
             continue
         torch.manual_seed(args.seed)
         policy, pre, post = ve.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
+        if name == "consensus":  # no training: the head's prior alone
+            ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+            logs[name] = {"steps": 0, "history": []}
+            common.write_json(dest.parent / "train_log.json", logs[name])
+            continue
         policy.train()
         fps = LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps).fps
         demos = Keys(LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps,
@@ -261,7 +267,7 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
     return rows, success
 
 
-RANK_RULES = ("perplexity (paper)", "head demos", "head dagger")
+RANK_RULES = ("perplexity (paper)", *(f"head {n}" for n in HEADS))
 
 
 def stage_rank(args) -> dict:
@@ -277,7 +283,8 @@ def stage_rank(args) -> dict:
     for name in HEADS:
         pols[name], p = load_policy(head_checkpoint(args, name), "cpu")
         pre = pre or p
-    same_drafter(pols["demos"], pols["dagger"])
+    for name in HEADS[:-1]:
+        same_drafter(pols[name], pols["dagger"])
     _, post = make_pre_post_processors(pols["dagger"].config, pretrained_path=str(head_checkpoint(args, "dagger")))
     rows, episodes, t0 = [], [], time.perf_counter()
     bar = tqdm(total=len(vs.TASKS) * args.eval_episodes, desc="rank")
@@ -415,7 +422,8 @@ def render_markdown(r: dict) -> str:
               f"Collected: {c['samples']} states from {len(c['episodes'])} policy rollouts on training seeds "
               f"{c['seeds'][0]}-{c['seeds'][1]} ({c['successes']} solved), labelled every {c['label_every']} steps by "
               "the scripted expert. Heads trained alone (drafter unchanged): " + "; ".join(
-                  f"`{n}` {h['steps']} steps, pair accuracy {h['history'][-1]['head_pair_acc']:.3f}"
+                  f"`{n}` {h['steps']} steps" + (f", pair accuracy {h['history'][-1]['head_pair_acc']:.3f}"
+                                                  if h["history"] else " (untrained: its consensus prior alone)")
                   for n, h in r["head_training"].items()), ""]
     if r["rank"]:
         k = r["rank"]
