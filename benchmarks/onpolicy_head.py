@@ -258,7 +258,7 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
             row[n] = float(err[int(s.argmax())])
             row[f"rho {n}"] = ov._spearman(s.numpy(), -err)
         rows.append(row)
-        for a in raw[int(scores[f"head {args.follow}"].argmax())][: cfg.n_action_steps]:
+        for a in executed(args.follow, raw, err, scores)[: cfg.n_action_steps]:
             raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
             step += 1
             if info["success"]:
@@ -268,6 +268,20 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
 
 
 RANK_RULES = ("perplexity (paper)", *(f"head {n}" for n in HEADS))
+FOLLOW = {"oracle": "the draft nearest the expert's label (an upper bound for any verifier of these drafts)",
+          "first": "the first draft (`diffusion`)", "mean": "the drafts' mean (`draft_mean`)",
+          "paper": "the paper's perplexity argmin (`adv`)", **{n: f"the {n} head's pick" for n in HEADS}}
+
+
+def executed(follow: str, raw: np.ndarray, err: np.ndarray, scores: dict) -> np.ndarray:
+    """The chunk (H, A) the rollout executes: raw (M, H, A) drafts, err (M,) their errors to the label."""
+    if follow == "oracle":
+        return raw[int(err.argmin())]
+    if follow == "first":
+        return raw[0]
+    if follow == "mean":
+        return raw.mean(0)
+    return raw[int(scores["perplexity (paper)" if follow == "paper" else f"head {follow}"].argmax())]
 
 
 def stage_rank(args) -> dict:
@@ -307,12 +321,12 @@ def stage_rank(args) -> dict:
                     "mean_minus_chosen_ci95": vs.cluster_ci(a["mean"] - a[n], a["episode"]),
                     "rank_corr_score_vs_minus_error": float(np.nanmean(a[f"rho {n}"]))}
     d = a["head dagger"] - a["head demos"]
-    summary = {"follow": f"head {args.follow}", "chunks": len(rows), "episodes": episodes,
+    summary = {"follow": args.follow, "follow_text": FOLLOW[args.follow], "chunks": len(rows), "episodes": episodes,
                "successes": sum(e["success"] for e in episodes), "seconds": time.perf_counter() - t0,
                "mse": {k: float(a[k].mean()) for k in ("random", "mean", "oracle")}, "rules": rules,
                "dagger_minus_demos": {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, a["episode"])},
                "machine": common.finish_machine_info(info)}
-    common.write_json(work_dir(args) / "rank.json", summary)
+    common.write_json(work_dir(args) / f"rank_{args.follow}.json", summary)
     print(json.dumps({k: summary[k] for k in ("successes", "chunks", "rules", "dagger_minus_demos")}, indent=1),
           flush=True)
     return summary
@@ -350,8 +364,8 @@ def by_seed(results: list[dict]) -> dict[str, dict[str, dict[int, bool]]]:
     return table
 
 
-def paired_rows(table: dict, names: list[str]) -> tuple[dict, dict]:
-    """Success rows and the paired differences of every name against `diffusion` and `adv`, over the (task, seed)
+def paired_rows(table: dict, names: list[str], baselines=("diffusion", "adv")) -> tuple[dict, dict]:
+    """Success rows and the paired differences of every name against each of `baselines`, over the (task, seed)
     episodes every name ran (the intersection; its size is in every row)."""
     import sim_success
 
@@ -359,7 +373,7 @@ def paired_rows(table: dict, names: list[str]) -> tuple[dict, dict]:
     flat = {n: [table[n][t][s] for t, s in keys] for n in names}
     rows = {n: sim_success.mode_row(flat[n], float("nan")) for n in names}
     diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
-             for a in names for b in ("diffusion", "adv") if b in names and a != b and a != "diffusion"}
+             for a in names for b in baselines if b in names and a != b and a not in baselines[:1]}
     return rows, diffs
 
 
@@ -375,7 +389,8 @@ def stage_report(args) -> dict:
     result = {"benchmark": "onpolicy_head", "steps": args.steps, "sim_files": [str(p) for p in stored],
               "collect": json.loads((work / "onpolicy.json").read_text()),
               "head_training": {n: json.loads((work / n / "train_log.json").read_text()) for n in HEADS},
-              "rank": json.loads((work / "rank.json").read_text()) if (work / "rank.json").exists() else None,
+              "rank": json.loads((work / "rank_dagger.json").read_text()) if (work / "rank_dagger.json").exists()
+              else None, "closed_loop": closed_loop(work),
               "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv]),
               "machine": common.finish_machine_info(info)}
     stem = common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
@@ -414,6 +429,23 @@ def plot(r: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def closed_loop(work: Path) -> dict | None:
+    """Success of every `rank --follow` rule in the labelling harness (recorder's env and renderer), paired by
+    (task, seed) against the first draft; `oracle` executes the draft nearest the expert's label."""
+    runs = {json.loads(p.read_text())["follow"]: json.loads(p.read_text()) for p in sorted(work.glob("rank_*.json"))}
+    if "first" not in runs:
+        return None
+    table = {f: {} for f in runs}
+    for f, r in runs.items():
+        for e in r["episodes"]:
+            table[f].setdefault(e["task"], {})[e["seed"]] = bool(e["success"])
+    order = [f for f in FOLLOW if f in runs]
+    rows, diffs = paired_rows(table, order, baselines=("first",))
+    for f in order:
+        rows[f]["text"] = FOLLOW[f]
+    return {"modes": rows, "paired_differences": diffs}
+
+
 def render_markdown(r: dict) -> str:
     ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
     c, lines = r["collect"], []
@@ -436,8 +468,20 @@ def render_markdown(r: dict) -> str:
                   f"Random draft {k['mse']['random']:.4f}, mean of drafts {k['mse']['mean']:.4f}, oracle "
                   f"{k['mse']['oracle']:.4f}. Dagger head minus demos head: "
                   + ci(k["dagger_minus_demos"]["mean"], k["dagger_minus_demos"]["ci95_episodes"]) + ".", ""]
+    cl = r.get("closed_loop")
+    if cl:
+        n = next(iter(cl["modes"].values()))["episodes"]
+        lines += [f"## Closed loop in the labelling harness ({n} paired episodes: the recorder's env and renderer, "
+                  "every chunk labelled by the expert)", "",
+                  common.markdown_table(["executing", "success", "95% Wilson"], [
+                      [f"{f}: {m['text']}", f"{m['successes']}/{m['episodes']}",
+                       f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"] for f, m in cl["modes"].items()]), "",
+                  common.markdown_table(["paired difference", "points", "95% CI"], [
+                      [n, f"{d['points']:+.1f}", f"[{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"]
+                      for n, d in cl["paired_differences"].items()]), ""]
     s = r["sim"]
-    lines += ["## MetaWorld success on the same (task, seed) episodes", "",
+    lines += ["## MetaWorld success on the same (task, seed) episodes (LeRobot's eval_policy, the sweep's protocol)",
+              "",
               common.markdown_table(["variant", "success", "95% Wilson"], [
                   [n, f"{m['successes']}/{m['episodes']}", f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"]
                   for n, m in s["modes"].items()]), "",
@@ -469,7 +513,8 @@ def parse_args(argv=None):
     p.add_argument("--onpolicy-share", type=float, default=0.5)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--follow", choices=HEADS, default="dagger", help="rank: whose pick is executed")
+    p.add_argument("--follow", choices=list(FOLLOW), default="dagger",
+                   help="rank: which chunk is executed (its successes feed the report's closed-loop table)")
     return p.parse_args(argv)
 
 
