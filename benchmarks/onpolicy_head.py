@@ -46,7 +46,8 @@ import onpolicy_verifier as ov  # noqa: E402
 import verification_sweep as vs  # noqa: E402
 import verify_extensions as ve  # noqa: E402
 
-HEADS = ("consensus", "demos", "dagger")  # consensus: an untrained head, i.e. its prior alone (the most central draft)
+HEADS = ("consensus", "demos", "dagger", "dagger2")  # consensus: an untrained head, i.e. its prior alone
+COLLECT_FILES = {1: "onpolicy.npz", 2: "onpolicy_round2.npz"}  # DAgger rounds: 1 rolls out the checkpoint, 2 the dagger head
 HEAD_VARIANT = {"inference_mode": "adv", "verify_lm": False, "verify_head_weight": 1.0}  # select by the head alone
 
 
@@ -62,8 +63,9 @@ def head_checkpoint(args, name: str) -> Path:
 
 
 @torch.no_grad()
-def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *, verified: bool) -> tuple[list, bool]:
-    """One rollout of the policy; every `label_every` steps (image, state, expert label chunk (H, A) raw)."""
+def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *, pick: str) -> tuple[list, bool]:
+    """One rollout of the policy; every `label_every` steps (image, state, expert label chunk (H, A) raw).
+    pick: which draft is executed: `paper` (perplexity argmax), `head` (the policy's head alone), `first`."""
     from lerobot_policy_advla.demo.metaworld_data import _reset
 
     cfg, model = policy.config, policy.model
@@ -80,7 +82,8 @@ def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *,
             batch = pre(ov.policy_batch(image, raw_obs, task_desc))
             prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
             drafts = model.draft(prefix, args.num_drafts, noise=torch.randn(1, args.num_drafts, H, A, generator=gen))
-            idx = int(model.verify(prefix, drafts)[0].argmax()) if verified else 0
+            idx = 0 if pick == "first" else int((model.verify(prefix, drafts) if pick == "paper" else
+                                                 -model.verify_head(drafts, prefix.head_context))[0].argmax())
             queue = list(post(drafts[0]).numpy()[idx][: cfg.n_action_steps])
         raw_obs, _, _, _, info = menv._env.step(np.clip(queue.pop(0), -1, 1).astype(np.float32))
         step += 1
@@ -99,7 +102,9 @@ def stage_collect(args) -> dict:
     if args.collect_seed < args.eval_seed + args.eval_episodes and args.collect_seed + args.collect_episodes > args.eval_seed:
         raise SystemExit(f"--collect-seed {args.collect_seed}..{args.collect_seed + args.collect_episodes - 1} "
                          f"overlaps the evaluation seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}")
-    ckpt = vs.checkpoint_dir(args.out, args.steps)
+    # round 1: the sweep checkpoint, verified draft on even seeds and first draft on odd ones; round 2: the round-1
+    # (dagger) head's own picks, i.e. the states the deployed rule visits
+    ckpt = vs.checkpoint_dir(args.out, args.steps) if args.round == 1 else head_checkpoint(args, "dagger")
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     rec: dict[str, list] = {k: [] for k in ("image", "state", "label", "step", "task", "episode")}
@@ -111,7 +116,7 @@ def stage_collect(args) -> dict:
             raise RuntimeError(f"{task}: labelling twice from one state gave two chunks; the snapshot misses state")
         for seed in range(args.collect_seed, args.collect_seed + args.collect_episodes):
             samples, ok = collect_episode(policy, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args,
-                                          verified=seed % 2 == 0)
+                                          pick="head" if args.round == 2 else "paper" if seed % 2 == 0 else "first")
             for s in samples:
                 for k in ("image", "state", "label", "step"):
                     rec[k].append(s[k])
@@ -121,7 +126,7 @@ def stage_collect(args) -> dict:
             bar.update(1)
         menv.close()
     bar.close()
-    path = work_dir(args) / "onpolicy.npz"
+    path = work_dir(args) / COLLECT_FILES[args.round]
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **{k: np.asarray(v) for k, v in rec.items()})
     summary = {"checkpoint": str(ckpt), "samples": len(rec["step"]), "episodes": episodes,
@@ -201,9 +206,10 @@ def stage_train(args) -> dict:
         demos = Keys(LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps,
                                     delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]}))
         parts, shares = [demos], [1.0]
-        if name == "dagger":
-            parts, shares = [demos, OnPolicyStates(work_dir(args) / "onpolicy.npz")], [1 - args.onpolicy_share,
-                                                                                         args.onpolicy_share]
+        if name in ("dagger", "dagger2"):  # dagger2: both rounds' states, half each of the on-policy share
+            rounds = [COLLECT_FILES[1]] if name == "dagger" else list(COLLECT_FILES.values())
+            parts += [OnPolicyStates(work_dir(args) / f) for f in rounds]
+            shares = [1 - args.onpolicy_share] + [args.onpolicy_share / len(rounds)] * len(rounds)
         loader = mixture_loader(parts, shares, batch_size=args.batch_size, num_samples=args.head_steps * args.batch_size,
                                 seed=args.seed)
         t0 = time.perf_counter()
@@ -267,7 +273,6 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
     return rows, success
 
 
-RANK_RULES = ("perplexity (paper)", *(f"head {n}" for n in HEADS))
 FOLLOW = {"oracle": "the draft nearest the expert's label (an upper bound for any verifier of these drafts)",
           "first": "the first draft (`diffusion`)", "mean": "the drafts' mean (`draft_mean`)",
           "paper": "the paper's perplexity argmin (`adv`)", **{n: f"the {n} head's pick" for n in HEADS}}
@@ -294,10 +299,10 @@ def stage_rank(args) -> dict:
 
     info = common.machine_info("cpu")
     pols, pre = {}, None
-    for name in HEADS:
+    for name in [h for h in HEADS if head_checkpoint(args, h).exists() or h == "dagger"]:  # dagger2 when trained
         pols[name], p = load_policy(head_checkpoint(args, name), "cpu")
         pre = pre or p
-    for name in HEADS[:-1]:
+    for name in pols:
         same_drafter(pols[name], pols["dagger"])
     _, post = make_pre_post_processors(pols["dagger"].config, pretrained_path=str(head_checkpoint(args, "dagger")))
     rows, episodes, t0 = [], [], time.perf_counter()
@@ -313,21 +318,23 @@ def stage_rank(args) -> dict:
     bar.close()
     a = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     rules = {}
-    for n in RANK_RULES:
+    for n in ["perplexity (paper)", *(f"head {h}" for h in pols)]:
         d = a[n] - a["random"]
         rules[n] = {"mse": float(a[n].mean()), "minus_random": float(d.mean()),
                     "ci95_episodes": vs.cluster_ci(d, a["episode"]),
                     "mean_minus_chosen": float((a["mean"] - a[n]).mean()),
                     "mean_minus_chosen_ci95": vs.cluster_ci(a["mean"] - a[n], a["episode"]),
                     "rank_corr_score_vs_minus_error": float(np.nanmean(a[f"rho {n}"]))}
-    d = a["head dagger"] - a["head demos"]
+    pairs = [(x, y) for x, y in (("dagger", "demos"), ("dagger2", "dagger"), ("dagger2", "demos")) if x in pols]
+    diffs = {f"head {x} - head {y}": a[f"head {x}"] - a[f"head {y}"] for x, y in pairs}
     summary = {"follow": args.follow, "follow_text": FOLLOW[args.follow], "chunks": len(rows), "episodes": episodes,
                "successes": sum(e["success"] for e in episodes), "seconds": time.perf_counter() - t0,
                "mse": {k: float(a[k].mean()) for k in ("random", "mean", "oracle")}, "rules": rules,
-               "dagger_minus_demos": {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, a["episode"])},
+               "head_differences": {k: {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, a["episode"])}
+                                    for k, d in diffs.items()},
                "machine": common.finish_machine_info(info)}
     common.write_json(work_dir(args) / f"rank_{args.follow}.json", summary)
-    print(json.dumps({k: summary[k] for k in ("successes", "chunks", "rules", "dagger_minus_demos")}, indent=1),
+    print(json.dumps({k: summary[k] for k in ("successes", "chunks", "rules", "head_differences")}, indent=1),
           flush=True)
     return summary
 
@@ -387,10 +394,11 @@ def stage_report(args) -> dict:
     rows, diffs = paired_rows(table, names)
     info = common.machine_info("cpu")
     result = {"benchmark": "onpolicy_head", "steps": args.steps, "sim_files": [str(p) for p in stored],
-              "collect": json.loads((work / "onpolicy.json").read_text()),
-              "head_training": {n: json.loads((work / n / "train_log.json").read_text()) for n in HEADS},
-              "rank": json.loads((work / "rank_dagger.json").read_text()) if (work / "rank_dagger.json").exists()
-              else None, "closed_loop": closed_loop(work),
+              "collect": [json.loads((work / f).with_suffix(".json").read_text()) for f in COLLECT_FILES.values()
+                          if (work / f).with_suffix(".json").exists()],
+              "head_training": {n: json.loads((work / n / "train_log.json").read_text()) for n in HEADS
+                                if (work / n / "train_log.json").exists()},
+              "rank": ranking_run(work), "closed_loop": closed_loop(work),
               "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv]),
               "machine": common.finish_machine_info(info)}
     stem = common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
@@ -429,6 +437,14 @@ def plot(r: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def ranking_run(work: Path) -> dict | None:
+    """The ranking table's run: the one executing the last DAgger round's head (it scores with every head)."""
+    for follow in ("dagger2", "dagger"):
+        if (work / f"rank_{follow}.json").exists():
+            return json.loads((work / f"rank_{follow}.json").read_text())
+    return None
+
+
 def closed_loop(work: Path) -> dict | None:
     """Success of every `rank --follow` rule in the labelling harness (recorder's env and renderer), paired by
     (task, seed) against the first draft; `oracle` executes the draft nearest the expert's label."""
@@ -448,12 +464,13 @@ def closed_loop(work: Path) -> dict | None:
 
 def render_markdown(r: dict) -> str:
     ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
-    c, lines = r["collect"], []
-    lines += [f"# A verification head trained on policy-visited states (checkpoint at {r['steps']} steps)", "",
-              f"Command: `{r['command']}`", "", f"Machine: {common.machine_line(r['machine'])}.", "",
-              f"Collected: {c['samples']} states from {len(c['episodes'])} policy rollouts on training seeds "
-              f"{c['seeds'][0]}-{c['seeds'][1]} ({c['successes']} solved), labelled every {c['label_every']} steps by "
-              "the scripted expert. Heads trained alone (drafter unchanged): " + "; ".join(
+    lines = [f"# A verification head trained on policy-visited states (checkpoint at {r['steps']} steps)", "",
+             f"Command: `{r['command']}`", "", f"Machine: {common.machine_line(r['machine'])}.", ""]
+    for i, c in enumerate(r["collect"], 1):
+        lines += [f"DAgger round {i}: {c['samples']} states from {len(c['episodes'])} rollouts of `{c['checkpoint']}` "
+                  f"on training seeds {c['seeds'][0]}-{c['seeds'][1]} ({c['successes']} solved), labelled every "
+                  f"{c['label_every']} steps by the scripted expert.", ""]
+    lines += ["Heads trained alone (drafter unchanged): " + "; ".join(
                   f"`{n}` {h['steps']} steps" + (f", pair accuracy {h['history'][-1]['head_pair_acc']:.3f}"
                                                   if h["history"] else " (untrained: its consensus prior alone)")
                   for n, h in r["head_training"].items()), ""]
@@ -466,8 +483,8 @@ def render_markdown(r: dict) -> str:
                        ci(x["mean_minus_chosen"], x["mean_minus_chosen_ci95"]),
                        f"{x['rank_corr_score_vs_minus_error']:+.3f}"] for n, x in k["rules"].items()]), "",
                   f"Random draft {k['mse']['random']:.4f}, mean of drafts {k['mse']['mean']:.4f}, oracle "
-                  f"{k['mse']['oracle']:.4f}. Dagger head minus demos head: "
-                  + ci(k["dagger_minus_demos"]["mean"], k["dagger_minus_demos"]["ci95_episodes"]) + ".", ""]
+                  f"{k['mse']['oracle']:.4f}. " + "; ".join(f"{n}: {ci(d['mean'], d['ci95_episodes'])}"
+                                                             for n, d in k["head_differences"].items()) + ".", ""]
     cl = r.get("closed_loop")
     if cl:
         n = next(iter(cl["modes"].values()))["episodes"]
@@ -499,7 +516,8 @@ def parse_args(argv=None):
                    help="report: other sweep folders whose sim/ holds this budget on more seeds")
     p.add_argument("--steps", type=int, default=1200, help="the sweep checkpoint (training budget)")
     p.add_argument("--heads", nargs="+", choices=HEADS, default=list(HEADS))
-    p.add_argument("--collect-seed", type=int, default=2000)
+    p.add_argument("--round", type=int, choices=sorted(COLLECT_FILES), default=1, help="collect: the DAgger round")
+    p.add_argument("--collect-seed", type=int, default=None, help="default 2000 (round 1), 3000 (round 2)")
     p.add_argument("--collect-episodes", type=int, default=10, help="per task")
     p.add_argument("--label-every", type=int, default=2)
     p.add_argument("--eval-seed", type=int, default=1000)
@@ -521,6 +539,8 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.WARNING)
     args = parse_args(argv)
+    if args.collect_seed is None:
+        args.collect_seed = 1000 + 1000 * args.round
     torch.set_num_threads(1)
     {"collect": stage_collect, "train": stage_train, "rank": stage_rank, "sim": stage_sim,
      "report": stage_report}[args.stage](args)
