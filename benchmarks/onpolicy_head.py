@@ -408,30 +408,41 @@ def stage_report(args) -> dict:
 
 
 def plot(r: dict, path: Path) -> None:
-    """Left: success per variant (Wilson 95%); right: chosen - random on policy-visited states per rule."""
+    """Success per variant (Wilson 95%) in LeRobot's eval_policy and in the labelling harness (with the oracle
+    pick), and chosen - random on policy-visited states per rule (episode CI)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    modes = r["sim"]["modes"]
-    rates = [100 * m["success_rate"] for m in modes.values()]
-    err = [[rt - 100 * m["ci95"][0] for rt, m in zip(rates, modes.values())],
-           [100 * m["ci95"][1] - rt for rt, m in zip(rates, modes.values())]]
-    axes[0].bar(list(modes), rates, yerr=err, capsize=4, color="tab:blue")
-    n = next(iter(modes.values()))["episodes"]
-    axes[0].set(ylabel="success %", title=f"MetaWorld success, {n} paired episodes ({r['steps']} steps)")
-    axes[0].tick_params(axis="x", rotation=20)
-    if r["rank"]:
-        rules = r["rank"]["rules"]
-        y = [x["minus_random"] for x in rules.values()]
-        yerr = [[v - x["ci95_episodes"][0] for v, x in zip(y, rules.values())],
-                [x["ci95_episodes"][1] - v for v, x in zip(y, rules.values())]]
-        axes[1].bar(list(rules), y, yerr=yerr, capsize=4, color="tab:orange")
-        axes[1].axhline(0, color="k", lw=0.8)
-        axes[1].set(ylabel="chosen - random MSE (raw; < 0: selection helps)",
-                    title="ranking on policy-visited states (episode CI)")
+    def bars(ax, modes: dict, color: str, title: str) -> None:
+        rates = [100 * m["success_rate"] for m in modes.values()]
+        err = [[rt - 100 * m["ci95"][0] for rt, m in zip(rates, modes.values(), strict=True)],
+               [100 * m["ci95"][1] - rt for rt, m in zip(rates, modes.values(), strict=True)]]
+        ax.bar(list(modes), rates, yerr=err, capsize=4, color=color)
+        ax.set(ylabel="success %", ylim=(0, 100), title=title)
+        ax.tick_params(axis="x", rotation=30)
+
+    panels = [p for p in ("sim", "closed_loop", "rank") if r.get(p)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.5), squeeze=False)
+    for ax, panel in zip(axes[0], panels, strict=True):
+        if panel == "sim":
+            n = next(iter(r["sim"]["modes"].values()))["episodes"]
+            bars(ax, r["sim"]["modes"], "tab:blue", f"eval_policy success, {n} paired episodes")
+        elif panel == "closed_loop":
+            n = next(iter(r["closed_loop"]["modes"].values()))["episodes"]
+            bars(ax, r["closed_loop"]["modes"], "tab:green", f"labelling harness, {n} paired episodes")
+        else:
+            rules = r["rank"]["rules"]
+            y = [x["minus_random"] for x in rules.values()]
+            yerr = [[v - x["ci95_episodes"][0] for v, x in zip(y, rules.values(), strict=True)],
+                    [x["ci95_episodes"][1] - v for v, x in zip(y, rules.values(), strict=True)]]
+            ax.bar([n.replace("perplexity (paper)", "perplexity") for n in rules], y, yerr=yerr, capsize=4,
+                   color="tab:orange")
+            ax.axhline(0, color="k", lw=0.8)
+            ax.set(ylabel="chosen - random MSE (raw; < 0: selection helps)", title="ranking on policy-visited states")
+            ax.tick_params(axis="x", rotation=30)
+    fig.suptitle(f"checkpoint at {r['steps']} steps: verification heads vs the paper's verifier")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
