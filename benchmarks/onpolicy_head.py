@@ -404,7 +404,44 @@ def stage_report(args) -> dict:
     stem = common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
     common.write_outputs(stem, result, render_markdown(result))
     plot(result, stem.with_suffix(".png"))
+    if args.readme:
+        from report import replace_between
+
+        replace_between(args.readme, README_BEGIN, README_END, readme_summary(result, stem))
     return result
+
+
+README_BEGIN, README_END = "<!-- ONPOLICY-HEAD:BEGIN (benchmarks/onpolicy_head.py report) -->", "<!-- ONPOLICY-HEAD:END -->"
+
+
+def readme_summary(r: dict, stem: Path) -> str:
+    """The README block: ranking on policy-visited states, success in both harnesses, paired differences."""
+    ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
+    pts = lambda d: f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"  # noqa: E731
+    rel = stem.relative_to(common.REPO_ROOT).as_posix()
+    out = [f"Checkpoint at {r['steps']} steps of the verification sweep; heads trained alone (the same drafter in "
+           f"every row); [full report]({rel}.md), machine: {common.machine_line(r['machine'])}.", ""]
+    k = r["rank"]
+    if k:
+        out += [f"Ranking on the evaluation seeds' policy-visited states ({len(k['episodes'])} episodes, "
+                f"{k['chunks']} chunks, the same 8 drafts under every rule, labelled by the scripted expert; raw "
+                "MSE, 95% CI over episodes; random draft "
+                f"{k['mse']['random']:.3f}, mean of drafts {k['mse']['mean']:.3f}, oracle {k['mse']['oracle']:.3f}):", "",
+                common.markdown_table(["rule", "chosen - random", "mean of drafts - chosen", "rank corr."], [
+                    [n, ci(x["minus_random"], x["ci95_episodes"]), ci(x["mean_minus_chosen"], x["mean_minus_chosen_ci95"]),
+                     f"{x['rank_corr_score_vs_minus_error']:+.2f}"] for n, x in k["rules"].items()]), ""]
+    sim, cl = r["sim"], r.get("closed_loop")
+    n = next(iter(sim["modes"].values()))["episodes"]
+    out += [f"MetaWorld success, LeRobot's eval_policy ({n} paired (task, seed) episodes): " + ", ".join(
+        f"{name} {m['successes']}/{m['episodes']}" for name, m in sim["modes"].items()) + "; " + ", ".join(
+        f"{name} {pts(d)}" for name, d in sim["paired_differences"].items()
+        if name.startswith("head") or name == "adv - diffusion") + " points.", ""]
+    if cl:
+        out += ["The same episodes in the labelling harness, by executed chunk: " + ", ".join(
+            f"{name} {m['successes']}/{m['episodes']}" for name, m in cl["modes"].items()) + "; minus `first`: "
+            + ", ".join(f"{name.split(' - ')[0]} {pts(d)}" for name, d in cl["paired_differences"].items()) + " points.",
+            ""]
+    return "\n".join(out)
 
 
 def plot(r: dict, path: Path) -> None:
@@ -542,6 +579,8 @@ def parse_args(argv=None):
     p.add_argument("--onpolicy-share", type=float, default=0.5)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
+                   help="README whose ONPOLICY-HEAD block `report` rewrites ('' to skip)")
     p.add_argument("--follow", choices=list(FOLLOW), default="dagger",
                    help="rank: which chunk is executed (its successes feed the report's closed-loop table)")
     return p.parse_args(argv)
