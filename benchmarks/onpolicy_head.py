@@ -264,12 +264,8 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
             row[n] = float(err[int(s.argmax())])
             row[f"rho {n}"] = ov._spearman(s.numpy(), -err)
         rows.append(row)
-        for a in executed(args.follow, raw, err, scores)[: cfg.n_action_steps]:
-            raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
-            step += 1
-            if info["success"]:
-                success = True
-                break
+        raw_obs, n, success = ov.execute(menv, raw_obs, executed(args.follow, raw, err, scores)[: cfg.n_action_steps])
+        step += n
     return rows, success
 
 

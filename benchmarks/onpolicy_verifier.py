@@ -117,13 +117,19 @@ def rollout(policy, pre, post, menv, task_desc: str, seed: int, args) -> tuple[l
                      "oracle": float(err.min()), "first": float(err[0]), "step": step,
                      "spread": float(draft_spread(drafts)[0]), "rho": _spearman(scores.numpy(), -err)})
         chunk = raw[chosen] if args.follow == "adv" else raw[0]
-        for a in chunk[:n_exec]:
-            raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
-            step += 1
-            if info["success"]:
-                success = True
-                break
+        raw_obs, n, success = execute(menv, raw_obs, chunk[:n_exec])
+        step += n
     return rows, success
+
+
+def execute(menv, raw_obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, int, bool]:
+    """Step the raw env through `actions` (T, A), clipped to [-1, 1], stopping at the first success:
+    (the last observation, the steps taken, success)."""
+    for i, a in enumerate(actions):
+        raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
+        if info["success"]:
+            return raw_obs, i + 1, True
+    return raw_obs, len(actions), False
 
 
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
