@@ -10,16 +10,20 @@ head, steps, batch, learning rate and seed trained on the demonstrations alone.
 
     collect  roll the sweep checkpoint out on *training* seeds (--collect-seed, never the evaluation seeds 1000..);
              every --label-every steps store the policy's input (image as recorded, state, task) and the expert's
-             label chunk; executed: the verified draft on even seeds, the first draft on odd ones
-    train    two heads on that checkpoint: `demos` (the sweep's training episodes) and `dagger` (the same episodes
-             and the collected states, --onpolicy-share of every batch); and `consensus`, the head untrained: its
-             output layer starts at zero, so it scores by its consensus prior alone (the most central draft, no VLM)
-    rank     on the evaluation seeds' policy-visited states (executing the dagger head's pick): chosen - random of
-             the paper's perplexity and the three heads on the same drafts, mean of drafts, oracle
+             label chunk; executed: the verified draft on even seeds, the first draft on odd ones. `--round 2`:
+             the dagger head's own rollouts (seeds 3000..), the states the deployed rule visits
+    train    heads on that checkpoint: `demos` (the sweep's training episodes), `dagger` (the same episodes and
+             round 1's states, --onpolicy-share of every batch), `dagger2` (both rounds), and `consensus`, the head
+             untrained: its output layer starts at zero, so it scores by its consensus prior alone (no VLM)
+    rank     on the evaluation seeds' policy-visited states: chosen - random of the paper's perplexity and every
+             head on the same drafts, mean of drafts, oracle; `--follow` picks the executed chunk (a head's pick,
+             `paper`, `first`, `mean`, or `oracle`: the draft nearest the expert's label, the most any verifier of
+             these drafts could do), and its successes make the report's closed-loop table
     sim      MetaWorld success of `adv` selecting by each head alone (`verify_lm=false`: no LM pass) through LeRobot's
              eval_policy on the sweep's (task, seed) episodes (its `sim` protocol, fast renderer)
     report   the sim rows beside the stored `adv` / `diffusion` / draft-mean rows of the same 80 episodes (the sweep's
-             seeds 1000-1004 and sweep_seeds' 1005-1019), paired by (task, seed); benchmarks/results/onpolicy_head.*
+             seeds 1000-1004 and sweep_seeds' 1005-1019), paired by (task, seed); the closed-loop rows of every
+             `rank --follow` run; benchmarks/results/onpolicy_head_<steps>.{json,md,png} and the README block
 
     python benchmarks/onpolicy_head.py collect|train|rank|sim|report [--steps 1200]
 """
