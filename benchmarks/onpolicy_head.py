@@ -89,9 +89,8 @@ def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *,
             idx = 0 if pick == "first" else int((model.verify(prefix, drafts) if pick == "paper" else
                                                  -model.verify_head(drafts, prefix.head_context))[0].argmax())
             queue = list(post(drafts[0]).numpy()[idx][: cfg.n_action_steps])
-        raw_obs, _, _, _, info = menv._env.step(np.clip(queue.pop(0), -1, 1).astype(np.float32))
-        step += 1
-        success = bool(info["success"])
+        raw_obs, n, success = ov.execute(menv, raw_obs, [queue.pop(0)])
+        step += n
     return samples, success
 
 
@@ -188,8 +187,6 @@ def mixture_loader(parts: list, shares: list[float], *, batch_size: int, num_sam
 
 
 def stage_train(args) -> dict:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     train_eps, _ = vs.episode_split()
     ckpt = vs.checkpoint_dir(args.out, args.steps)
     logs = {}
@@ -206,9 +203,7 @@ def stage_train(args) -> dict:
             common.write_json(dest.parent / "train_log.json", logs[name])
             continue
         policy.train()
-        fps = LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps).fps
-        demos = Keys(LeRobotDataset(vs.REPO_ID, root=args.out / "dataset", episodes=train_eps,
-                                    delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]}))
+        demos = Keys(ve.demo_chunks(args.out, train_eps, policy.config.chunk_size))
         parts, shares = [demos], [1.0]
         if name in ("dagger", "dagger2"):  # dagger2: both rounds' states, half each of the on-policy share
             rounds = [COLLECT_FILES[1]] if name == "dagger" else list(COLLECT_FILES.values())
@@ -496,7 +491,7 @@ def ranking_run(work: Path) -> dict | None:
 def closed_loop(work: Path) -> dict | None:
     """Success of every `rank --follow` rule in the labelling harness (recorder's env and renderer), paired by
     (task, seed) against the first draft; `oracle` executes the draft nearest the expert's label."""
-    runs = {json.loads(p.read_text())["follow"]: json.loads(p.read_text()) for p in sorted(work.glob("rank_*.json"))}
+    runs = {r["follow"]: r for r in (json.loads(p.read_text()) for p in sorted(work.glob("rank_*.json")))}
     if "first" not in runs:
         return None
     table = {f: {} for f in runs}
@@ -508,6 +503,17 @@ def closed_loop(work: Path) -> dict | None:
     for f in order:
         rows[f]["text"] = FOLLOW[f]
     return {"modes": rows, "paired_differences": diffs}
+
+
+def _success_table(modes: dict, label: str, text=lambda name, m: name) -> str:
+    return common.markdown_table([label, "success", "95% Wilson"], [
+        [text(n, m), f"{m['successes']}/{m['episodes']}", f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"]
+        for n, m in modes.items()])
+
+
+def _paired_table(diffs: dict) -> str:
+    return common.markdown_table(["paired difference", "points", "95% CI"], [
+        [n, f"{d['points']:+.1f}", f"[{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"] for n, d in diffs.items()])
 
 
 def render_markdown(r: dict) -> str:
@@ -538,21 +544,12 @@ def render_markdown(r: dict) -> str:
         n = next(iter(cl["modes"].values()))["episodes"]
         lines += [f"## Closed loop in the labelling harness ({n} paired episodes: the recorder's env and renderer, "
                   "every chunk labelled by the expert)", "",
-                  common.markdown_table(["executing", "success", "95% Wilson"], [
-                      [f"{f}: {m['text']}", f"{m['successes']}/{m['episodes']}",
-                       f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"] for f, m in cl["modes"].items()]), "",
-                  common.markdown_table(["paired difference", "points", "95% CI"], [
-                      [n, f"{d['points']:+.1f}", f"[{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"]
-                      for n, d in cl["paired_differences"].items()]), ""]
+                  _success_table(cl["modes"], "executing", lambda f, m: f"{f}: {m['text']}"), "",
+                  _paired_table(cl["paired_differences"]), ""]
     s = r["sim"]
     lines += ["## MetaWorld success on the same (task, seed) episodes (LeRobot's eval_policy, the sweep's protocol)",
               "",
-              common.markdown_table(["variant", "success", "95% Wilson"], [
-                  [n, f"{m['successes']}/{m['episodes']}", f"[{100 * m['ci95'][0]:.0f}, {100 * m['ci95'][1]:.0f}] %"]
-                  for n, m in s["modes"].items()]), "",
-              common.markdown_table(["paired difference", "points", "95% CI"], [
-                  [n, f"{d['points']:+.1f}", f"[{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"]
-                  for n, d in s["paired_differences"].items()]), ""]
+              _success_table(s["modes"], "variant"), "", _paired_table(s["paired_differences"]), ""]
     return "\n".join(lines)
 
 
@@ -573,12 +570,8 @@ def parse_args(argv=None):
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
-    p.add_argument("--head-steps", type=int, default=800)
-    p.add_argument("--head-lr", type=float, default=1e-3)
-    p.add_argument("--head-train-drafts", type=int, default=8)
+    ve.add_head_training_args(p)
     p.add_argument("--onpolicy-share", type=float, default=0.5)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
                    help="README whose ONPOLICY-HEAD block `report` rewrites ('' to skip)")
     p.add_argument("--follow", choices=list(FOLLOW), default="dagger",

@@ -113,10 +113,26 @@ def save_head_checkpoint(policy, pre, post, dest: Path, source: Path) -> None:
         shutil.copy(source / "train_config.json", dest / "train_config.json")
 
 
-def stage_head(out: Path, args) -> dict:
-    """Train the head alone on each budget's checkpoint; saves <out>/verify_head/<step>/pretrained_model."""
+def demo_chunks(out: Path, episodes: list[int], chunk_size: int):
+    """The sweep's recorded episodes as a LeRobotDataset whose `action` is the next `chunk_size` actions."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    fps = LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=episodes).fps
+    return LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=episodes,
+                          delta_timestamps={"action": [i / fps for i in range(chunk_size)]})
+
+
+def add_head_training_args(p: argparse.ArgumentParser) -> None:
+    """The head-training flags (`train_head`'s schedule, `verify_head_train_drafts`, batch, seed) of both scripts."""
+    p.add_argument("--head-steps", type=int, default=800)
+    p.add_argument("--head-lr", type=float, default=1e-3)
+    p.add_argument("--head-train-drafts", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+
+
+def stage_head(out: Path, args) -> dict:
+    """Train the head alone on each budget's checkpoint; saves <out>/verify_head/<step>/pretrained_model."""
     train_eps, _ = vs.episode_split()
     logs = {}
     for step in args.head_budgets:
@@ -129,9 +145,7 @@ def stage_head(out: Path, args) -> dict:
         policy, pre, post = load_with_head(vs.checkpoint_dir(out, step), verify_head_only=True,
                                            verify_head_train_drafts=args.head_train_drafts)
         policy.train()
-        fps = LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=train_eps).fps
-        ds = LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=train_eps,
-                            delta_timestamps={"action": [i / fps for i in range(policy.config.chunk_size)]})
+        ds = demo_chunks(out, train_eps, policy.config.chunk_size)
         loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=1,
                                              drop_last=True, generator=torch.Generator().manual_seed(args.seed))
         t0 = time.perf_counter()
@@ -456,11 +470,7 @@ def parse_args(argv=None):
     p.add_argument("stage", choices=["head", "heldout", "sim", "latency", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
     p.add_argument("--head-budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(HEAD_BUDGETS))
-    p.add_argument("--head-steps", type=int, default=800)
-    p.add_argument("--head-lr", type=float, default=1e-3)
-    p.add_argument("--head-train-drafts", type=int, default=8)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
+    add_head_training_args(p)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--max-frames", type=int, default=256, help="must be the sweep's (its stored drafts are reused)")
     p.add_argument("--max-batches", type=int, default=None, help="only the first held-out batches (smoke runs)")
