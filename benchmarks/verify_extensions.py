@@ -113,12 +113,13 @@ def save_head_checkpoint(policy, pre, post, dest: Path, source: Path) -> None:
         shutil.copy(source / "train_config.json", dest / "train_config.json")
 
 
-def demo_chunks(out: Path, episodes: list[int], chunk_size: int):
-    """The sweep's recorded episodes as a LeRobotDataset whose `action` is the next `chunk_size` actions."""
+def demo_chunks(out: Path, episodes: list[int], chunk_size: int, repo_id: str = vs.REPO_ID):
+    """The recorded episodes in <out>/dataset (default: the sweep's) as a LeRobotDataset whose `action` is the next
+    `chunk_size` actions."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    fps = LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=episodes).fps
-    return LeRobotDataset(vs.REPO_ID, root=out / "dataset", episodes=episodes,
+    fps = LeRobotDataset(repo_id, root=out / "dataset", episodes=episodes).fps
+    return LeRobotDataset(repo_id, root=out / "dataset", episodes=episodes,
                           delta_timestamps={"action": [i / fps for i in range(chunk_size)]})
 
 

@@ -288,10 +288,13 @@ def record_metaworld_multitask(
 
 def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: int, image_size: int, fps: int,
                   frames_after_success: int, max_steps: int, repo_id: str, progress: bool, use_videos: bool,
-                  summary_json, wall_start: float | None = None) -> list[RecordSummary]:
+                  summary_json, wall_start: float | None = None,
+                  make_env=None) -> list[RecordSummary]:
     """Both recorders: one dataset, the tasks one after the other; `summary_json(summaries)` is written to
     SUMMARY_FILE. On any failure the half-written dataset is removed. A single task's `wall_s` counts from
-    `wall_start` to the end (dataset creation and finalize included); with several, each task's own loop."""
+    `wall_start` to the end (dataset creation and finalize included); with several, each task's own loop.
+    `make_env(task) -> MetaworldEnv` (default `_make_recording_env`) builds each task's env: its `expert_policy`
+    acts, its `task_description` labels the frames and its raw env's `info["success"]` ends an episode."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
@@ -311,7 +314,7 @@ def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: 
     quiet.enter_context(quiet_video_encoding())  # the encoder's banners and libav's INFO lines, per episode
     try:
         for task in tasks:
-            envs.append(_make_recording_env(task))
+            envs.append((make_env or _make_recording_env)(task))
             limit = envs[-1]._env.max_path_length  # 500: stepping further raises in metaworld
             if not 1 <= max_steps <= limit:
                 raise ValueError(f"max_steps must be in [1, {limit}], got {max_steps}")

@@ -1,0 +1,547 @@
+"""Does verification pay where averaging fails? A two-way faucet: one scene, one instruction, two experts.
+
+The sweep's demonstrations are scripted: the recorded chunk is (nearly) a function of the observation, so the
+drafts' spread is drafter error and their mean is the best chunk (verify_mean.py). Draft-and-verify is built for
+the other case, multimodal demonstrations, where a mean of two good chunks is a bad one. This benchmark makes
+that case offline, from MetaWorld's own parts:
+
+- the scene is `faucet-open-v3`'s; every episode gets the instruction `INSTRUCTION` ("Turn the faucet"), and
+  its expert is MetaWorld's scripted `faucet-open` policy on even seeds and `faucet-close` on odd ones (a fair
+  coin the observation does not show: the same scene distribution, the same start pose);
+- an episode succeeds when the handle reaches *either* goal, each by its own env's success rule
+  (`goal_distances`; 0.07 as in both envs); MetaWorld's open expert succeeds on 10/10 seeds in ~60 steps, the
+  close one on 10/10 in ~65, and the average of the two experts' actions on none of 10 in 200 steps (it
+  pushes the handle from above and turns it neither way): the mean of the two modes fails.
+
+Stages (each writes into --out; `all` runs them in order, skipping what exists):
+- `record`: `EPISODES` episodes (half each mode), the last `HELD_OUT` never trained on;
+- `train`: the demo's `lerobot-train` recipe (`tiny` backbone, chunk 20, 10 executed, batch 8), checkpoints
+  every --save-freq;
+- `eval`: per checkpoint and executed rule (`--follow`: `first` = `diffusion`, `paper` = `adv`, `mean` =
+  `draft_mean`, `consensus`, `oracle`), closed loop on evaluation seeds (1000.., never recorded): at every chunk
+  boundary M drafts, every rule's pick among the same drafts, and both experts' next H actions from the policy's
+  own state (`onpolicy_verifier.expert_chunk`), so each chunk's error is to its *nearest* mode; the executed
+  chunk's mode, mode switches per episode, success and which way the handle turned;
+- `report`: benchmarks/results/multimodal_faucet.{json,md,png} and the README block.
+
+    python benchmarks/multimodal_faucet.py all [--out outputs/multimodal_faucet]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import logging
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla)
+
+logger = logging.getLogger("multimodal_faucet")
+SCENE = "faucet-open-v3"
+INSTRUCTION = "Turn the faucet"
+MODES = ("open", "close")  # MODES[seed % 2] acts in a recorded episode
+SUCCESS_RADIUS = 0.07  # both faucet envs: success = handle within 0.07 of the goal
+EPISODES, HELD_OUT = 40, 4
+REPO_ID = "local/metaworld_two_way_faucet"
+STEPS, SAVE_FREQ = 2000, 1000
+FOLLOW = {"first": "the first draft (`diffusion`)", "paper": "the paper's perplexity argmin (`adv`)",
+          "mean": "the drafts' mean (`draft_mean`)", "consensus": "the draft nearest the others (`consensus`)",
+          "oracle": "the draft nearest either expert's label (an upper bound for any verifier of these drafts)",
+          "head": "the learned head's pick (`verify_head=value`, trained alone on the demonstrations, no LM pass)"}
+
+
+# ---- the task ----------------------------------------------------------------------------------------------
+
+
+def goal_distances(env) -> dict[str, float]:
+    """How far the faucet handle is from each mode's goal, each by its own MetaWorld env's success rule.
+
+    `SawyerFaucetOpenEnvV3`: site `handleStartOpen` (-1 cm in z) offset by (-0.04, 0, 0.03), goal = faucet base +
+    (+L, 0, 0.125); `SawyerFaucetCloseEnvV3`: site `handleStartClose` (-1 cm in z), goal = base + (-L, 0, 0.125).
+    """
+    low = np.array([0.0, 0.0, -0.01])
+    L = env._handle_length
+    open_obj = env._get_site_pos("handleStartOpen") + low + np.array([-0.04, 0.0, 0.03])
+    close_obj = env._get_site_pos("handleStartClose") + low
+    return {"open": float(np.linalg.norm(open_obj - (env.obj_init_pos + np.array([L, 0.0, 0.125])))),
+            "close": float(np.linalg.norm(close_obj - (env.obj_init_pos + np.array([-L, 0.0, 0.125]))))}
+
+
+def _two_way_class():
+    from metaworld.envs.sawyer_faucet_open_v3 import SawyerFaucetOpenEnvV3
+
+    class TwoWayFaucetEnv(SawyerFaucetOpenEnvV3):
+        """`faucet-open-v3` whose episode succeeds when the handle is turned either way; `mode` is the seed's
+        recorded expert (`MODES[seed % 2]`), read only by `TwoWayExpert` (the policy never sees it)."""
+
+        def reset(self, seed=None, options=None):
+            self.mode = MODES[seed % 2] if seed is not None else MODES[0]
+            return super().reset(seed=seed, options=options)
+
+        def evaluate_state(self, obs, action):
+            reward, info = super().evaluate_state(obs, action)
+            d = goal_distances(self)
+            info["open_to_goal"], info["close_to_goal"] = d["open"], d["close"]
+            info["success"] = float(min(d.values()) <= SUCCESS_RADIUS)
+            return reward, info
+
+    return TwoWayFaucetEnv
+
+
+class TwoWayExpert:
+    """MetaWorld's scripted faucet experts in the one scene: `mode` (default: the env's seed mode) picks which.
+
+    The close expert reads the handle where its own env reports it (site `handleStartClose`, -1 cm in z), so each
+    expert sees exactly the observation it was written for.
+    """
+
+    def __init__(self, env):
+        from metaworld.policies.sawyer_faucet_close_v3_policy import SawyerFaucetCloseV3Policy
+        from metaworld.policies.sawyer_faucet_open_v3_policy import SawyerFaucetOpenV3Policy
+
+        self.env, self.mode = env, None
+        self.experts = {"open": SawyerFaucetOpenV3Policy(), "close": SawyerFaucetCloseV3Policy()}
+
+    def get_action(self, obs: np.ndarray) -> np.ndarray:
+        mode = self.mode or self.env.mode
+        if mode == "close":
+            obs = obs.copy()
+            obs[4:7] = self.env._get_site_pos("handleStartClose") + np.array([0.0, 0.0, -0.01])
+        return self.experts[mode].get_action(obs)
+
+
+def make_env(task: str = SCENE):
+    """A `MetaworldEnv` (LeRobot's class, the recorder's kwargs) of the two-way faucet; `task` must be SCENE."""
+    from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
+
+    if task != SCENE:
+        raise ValueError(f"the two-way faucet lives in {SCENE!r}'s scene, got task {task!r}")
+    menv = _make_recording_env(SCENE)
+    menv._env.__class__ = _two_way_class()  # the same instance; only reset's mode and the success rule change
+    menv.task_description = INSTRUCTION
+    menv.expert_policy = TwoWayExpert(menv._env)
+    return menv
+
+
+def label_chunks(menv, raw_obs: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
+    """Both experts' next `horizon` actions from the current state, {mode: (H, A)}; the env is restored."""
+    import onpolicy_verifier as ov
+
+    expert = menv.expert_policy
+    try:
+        out = {}
+        for mode in MODES:
+            expert.mode = mode
+            out[mode] = ov.expert_chunk(menv, raw_obs, horizon)
+        return out
+    finally:
+        expert.mode = None
+
+
+# ---- record and train ----------------------------------------------------------------------------------------
+
+
+def episode_split(n: int = EPISODES, held_out: int = HELD_OUT) -> tuple[list[int], list[int]]:
+    return list(range(n - held_out)), list(range(n - held_out, n))
+
+
+def checkpoint_dir(out: Path, step: int) -> Path:
+    return out / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
+
+
+def stage_record(out: Path, episodes: int = EPISODES) -> None:
+    from lerobot_policy_advla.demo.metaworld_data import SUMMARY_FILE, _record_tasks
+
+    root = out / "dataset"
+    if root.exists():
+        print(f"record: {root} exists, kept")
+        return
+    t0 = time.perf_counter()
+    (summary,) = _record_tasks([SCENE], root, n_episodes=episodes, seed_start=0, image_size=128, fps=80,
+                               frames_after_success=10, max_steps=500, repo_id=REPO_ID, progress=True,
+                               use_videos=False, summary_json=lambda s: s[0].to_dict(), make_env=make_env)
+    modes = [MODES[s % 2] for s in summary.seeds]
+    rec = json.loads((root / SUMMARY_FILE).read_text())
+    rec["modes"] = modes
+    (root / SUMMARY_FILE).write_text(json.dumps(rec, indent=2))
+    print(f"record: {summary.frames} frames, {modes.count('open')} open and {modes.count('close')} close episodes, "
+          f"{time.perf_counter() - t0:.0f} s")
+
+
+def train_command(out: Path, steps: int, save_freq: int) -> list[str]:
+    from lerobot_policy_advla.demo.cli import DemoPlan, train_command as demo_train_command
+
+    train, _ = episode_split()
+    return demo_train_command(DemoPlan(steps=steps, num_workers=1), out / "dataset", REPO_ID, out / "train",
+                              episodes=train, save_freq=save_freq)
+
+
+def stage_train(out: Path, steps: int, save_freq: int) -> None:
+    import verification_sweep as vs
+
+    if checkpoint_dir(out, steps).exists():
+        print(f"train: {checkpoint_dir(out, steps)} exists, kept")
+        return
+    vs._run_lerobot_train(train_command(out, steps, save_freq), out, "train")
+
+
+
+def head_dir(out: Path, budget: int) -> Path:
+    return out / "head" / f"{budget:06d}" / "pretrained_model"
+
+
+def stage_head(out: Path, args) -> None:
+    """The learned verification head (`verify_head=value`) trained alone on the demonstrations, as
+    verify_extensions.py does on the sweep: it learns each draft's error to the *recorded* chunk, whose mode the
+    observation does not show. Saved as a checkpoint with the same drafter (<out>/head/<budget>)."""
+    import verify_extensions as ve
+
+    budget = args.budget or args.steps
+    dest, ckpt = head_dir(out, budget), checkpoint_dir(out, budget)
+    if dest.exists():
+        print(f"head: {dest} exists, kept")
+        return
+    torch.manual_seed(args.seed)
+    policy, pre, post = ve.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
+    policy.train()
+    ds = ve.demo_chunks(out, episode_split()[0], policy.config.chunk_size, repo_id=REPO_ID)
+    loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=1, drop_last=True,
+                                         generator=torch.Generator().manual_seed(args.seed))
+    t0 = time.perf_counter()
+    history, _ = ve.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head @ {budget}")
+    ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+    log = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size, "history": history,
+           "wall_s": time.perf_counter() - t0}
+    common.write_json(dest.parent / "train_log.json", log)
+    print(f"head {budget}: pair acc {history[-1]['head_pair_acc']:.3f} ({log['wall_s']:.0f} s)", flush=True)
+
+
+# ---- eval: closed loop, every rule's pick among the same drafts, errors to the nearest mode -----------------
+
+
+def eval_path(out: Path, budget: int, follow: str) -> Path:
+    return out / "eval" / f"{budget:06d}" / f"{follow}.json"
+
+
+def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray) -> dict[str, int]:
+    """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error."""
+    from lerobot_policy_advla.verifier import consensus_scores, select_drafts
+
+    paper = select_drafts(model.verify(prefix, drafts), "argmin").index  # the policy's `adv` rule
+    out = {"first": 0, "paper": int(paper[0]), "consensus": int(consensus_scores(drafts)[0].argmax()),
+           "oracle": int(err.argmin())}
+    if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
+        out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
+    return out
+
+
+@torch.no_grad()
+def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]:
+    """One episode executing `args.follow`'s chunk; per chunk boundary every rule's nearest-mode error."""
+    import onpolicy_verifier as ov
+
+    from lerobot_policy_advla.demo.metaworld_data import _reset
+
+    cfg, model = policy.config, policy.model
+    H, A, M = cfg.chunk_size, cfg.action_feature.shape[0], args.num_drafts
+    raw_obs = _reset(menv, seed)
+    gen = torch.Generator().manual_seed(seed)
+    rows, success, step = [], False, 0
+    while step < args.max_steps and not success:
+        batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, INSTRUCTION))
+        prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+        drafts = model.draft(prefix, M, noise=torch.randn(1, M, H, A, generator=gen))  # (1, M, H, A)
+        raw = post(drafts[0]).numpy()  # (M, H, A) raw action units
+        labels = label_chunks(menv, raw_obs, H)  # {mode: (H, A)}
+        per_mode = np.stack([((raw - labels[m][None]) ** 2).mean((1, 2)) for m in MODES])  # (2, M)
+        err, near = per_mode.min(0), per_mode.argmin(0)  # (M,): error to the nearest mode, which mode
+        mean = raw.mean(0)  # (H, A)
+        mean_per_mode = np.array([((mean - labels[m]) ** 2).mean() for m in MODES])
+        chosen = picks(model, prefix, drafts, err)
+        row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()),
+               "open_share": float((near == 0).mean()), "mode_gap": float(((labels["open"] - labels["close"]) ** 2).mean()),
+               **{r: float(err[i]) for r, i in chosen.items()}, **{f"mode {r}": MODES[near[i]] for r, i in chosen.items()}}
+        row["mode mean"] = MODES[int(mean_per_mode.argmin())]
+        rows.append(row)
+        chunk = mean if args.follow == "mean" else raw[chosen[args.follow]]
+        raw_obs, n, success = ov.execute(menv, raw_obs, chunk[: cfg.n_action_steps])
+        step += n
+    d = goal_distances(menv._env)
+    executed = [r[f"mode {args.follow}"] for r in rows]
+    ep = {"seed": seed, "success": bool(success), "steps": step, "chunks": len(rows),
+          "turned": min(d, key=d.get) if success else None, "goal_distances": d,
+          "mode_switches": int(sum(a != b for a, b in itertools.pairwise(executed)))}
+    return rows, ep
+
+
+def stage_eval(out: Path, args) -> dict:
+    from lerobot.policies.factory import make_pre_post_processors
+    from tqdm import tqdm
+    from verifier import load_policy
+
+    import verification_sweep as vs
+
+    budget = args.budget or args.steps
+    ckpt = head_dir(out, budget) if args.follow == "head" else checkpoint_dir(out, budget)
+    if not ckpt.exists():
+        raise FileNotFoundError(f"no checkpoint at {ckpt}: run the train stage (or pass --budget of a saved step)")
+    path = eval_path(out, budget, args.follow)
+    seeds = range(args.start_seed, args.start_seed + args.episodes)
+    if set(seeds) & set(range(EPISODES * 3)):
+        raise ValueError(f"evaluation seeds {seeds} overlap the recorded seeds (< {EPISODES * 3})")
+    info = common.machine_info("cpu")
+    policy, pre = load_policy(ckpt, "cpu")
+    _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    if policy.config.n_action_steps > policy.config.chunk_size:
+        raise ValueError("n_action_steps exceeds chunk_size")
+    menv = make_env()
+    rows, episodes, t0 = [], [], time.perf_counter()
+    for seed in tqdm(seeds, desc=f"eval {budget} {args.follow}"):
+        r, ep = rollout(policy, pre, post, menv, seed, args)
+        rows += [{**x, "episode": len(episodes)} for x in r]
+        episodes.append(ep)
+    menv.close()
+    a = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    rules = {}
+    for rule in (r for r in (*FOLLOW, "random") if r in a):
+        d = a[rule] - a["random"]
+        rules[rule] = {"mse": float(a[rule].mean()), "minus_random": float(d.mean()),
+                       "ci95_episodes": vs.cluster_ci(d, a["episode"])}
+    summary = {"budget": budget, "follow": args.follow, "follow_text": FOLLOW[args.follow], "checkpoint": str(ckpt),
+               "episodes": episodes, "successes": sum(e["success"] for e in episodes), "chunks": len(rows),
+               "seconds": time.perf_counter() - t0, "rules": rules, "rows": rows,
+               "command": " ".join(["python", *sys.argv]), "machine": common.finish_machine_info(info)}
+    common.write_json(path, summary)
+    print(json.dumps({k: summary[k] for k in ("budget", "follow", "successes", "chunks", "seconds")}), flush=True)
+    return summary
+
+
+
+# ---- report ------------------------------------------------------------------------------------------------
+
+README_BEGIN = "<!-- MULTIMODAL-FAUCET:BEGIN (benchmarks/multimodal_faucet.py report) -->"
+README_END = "<!-- MULTIMODAL-FAUCET:END -->"
+BASELINE = "first"  # `diffusion`: every difference is against one draft, executed unverified
+
+
+def load_runs(out: Path) -> dict[int, dict[str, dict]]:
+    """{budget: {follow: eval summary}} of every eval run on disk."""
+    runs: dict[int, dict[str, dict]] = {}
+    for path in sorted((out / "eval").glob("*/*.json")):
+        r = json.loads(path.read_text())
+        runs.setdefault(r["budget"], {})[r["follow"]] = r
+    if not runs:
+        raise FileNotFoundError(f"no eval runs under {out / 'eval'}: run the eval stage first")
+    return runs
+
+
+def budget_summary(runs: dict[str, dict]) -> dict:
+    """Success per executed rule with paired differences (by seed), and the ranking over every run's chunks."""
+    import sim_success
+
+    import verification_sweep as vs
+
+    success, diffs, modes = {}, {}, {}
+    seeds = sorted(set.intersection(*[{e["seed"] for e in r["episodes"]} for r in runs.values()]))
+    by_seed = {f: {e["seed"]: e for e in r["episodes"]} for f, r in runs.items()}
+    for f in (f for f in FOLLOW if f in runs):
+        ok = [by_seed[f][s]["success"] for s in seeds]
+        eps = [by_seed[f][s] for s in seeds]
+        success[f] = sim_success.mode_row(ok, runs[f]["seconds"])
+        modes[f] = {"turned_open": sum(e["turned"] == "open" for e in eps),
+                    "turned_close": sum(e["turned"] == "close" for e in eps),
+                    "mode_switches_per_episode": float(np.mean([e["mode_switches"] for e in eps])),
+                    "steps_per_episode": float(np.mean([e["steps"] for e in eps]))}
+    for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
+        for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
+            diffs[f"{f} - {b}"] = sim_success.paired_difference(
+                [by_seed[f][s]["success"] for s in seeds], [by_seed[b][s]["success"] for s in seeds])
+    rows = [{**x, "cluster": i * 10_000 + x["episode"]} for i, r in enumerate(runs.values()) for x in r["rows"]]
+    a = {k: np.array([x[k] for x in rows]) for k in ("random", "cluster", "open_share")}
+    ranking = {}
+    for rule in FOLLOW:  # over the chunks where the rule was scored (`head`: only the runs of the head checkpoint)
+        sub = [x for x in rows if rule in x]
+        if not sub:
+            continue
+        d = np.array([x[rule] - x["random"] for x in sub])
+        ranking[rule] = {"mse": float(np.mean([x[rule] for x in sub])), "minus_random": float(d.mean()),
+                         "ci95_episodes": vs.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub)}
+    split = (a["open_share"] > 0) & (a["open_share"] < 1)
+    return {"seeds": seeds, "success": success, "paired": diffs, "modes": modes, "ranking": ranking,
+            "chunks": len(rows), "random_mse": float(a["random"].mean()),
+            "split_chunks": float(split.mean()),
+            "first_chunk_open_share": float(np.mean([x["open_share"] for x in rows if x["step"] == 0]))}
+
+
+def stage_report(out: Path, args) -> dict:
+    runs = load_runs(out)
+    rec = json.loads((out / "dataset" / "meta" / "advla_recording.json").read_text())
+    result = {"budgets": {b: budget_summary(r) for b, r in sorted(runs.items())},
+              "recording": {k: rec[k] for k in ("episodes", "frames", "seeds", "modes", "steps_to_success")},
+              "follow": FOLLOW, "instruction": INSTRUCTION, "held_out": HELD_OUT,
+              "machine": next(iter(next(iter(runs.values())).values()))["machine"],
+              "eval_seconds": {b: {f: r["seconds"] for f, r in rs.items()} for b, rs in runs.items()}}
+    stem = common.RESULTS_DIR / "multimodal_faucet"
+    common.write_outputs(stem, result, render_markdown(result))
+    plot(result, stem.with_suffix(".png"))
+    if args.readme:
+        from report import replace_between
+
+        replace_between(args.readme, README_BEGIN, README_END, readme_summary(result))
+    return result
+
+
+def _pts(d: dict) -> str:
+    return f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"
+
+
+def _mse_ci(r: dict) -> str:
+    return f"{r['minus_random']:+.4f} [{r['ci95_episodes'][0]:+.4f}, {r['ci95_episodes'][1]:+.4f}]"
+
+
+def success_table(b: dict) -> str:
+    rows = []
+    for f, row in b["success"].items():
+        m = b["modes"][f]
+        rows.append([f"`{f}`: {FOLLOW[f]}", f"{row['successes']}/{row['episodes']}",
+                     f"[{100 * row['ci95'][0]:.0f}, {100 * row['ci95'][1]:.0f}] %",
+                     f"{m['turned_open']} / {m['turned_close']}", f"{m['mode_switches_per_episode']:.2f}",
+                     f"{m['steps_per_episode']:.0f}"])
+    return common.markdown_table(["executed chunk", "solved", "95% CI (Wilson)", "turned open / close",
+                                  "mode switches per episode", "steps per episode"], rows)
+
+
+def ranking_table(b: dict) -> str:
+    return common.markdown_table(
+        ["rule", "nearest-mode MSE", "minus a random draft (95% CI)"],
+        [[f"`{r}`", f"{v['mse']:.4f}", _mse_ci(v)] for r, v in b["ranking"].items()])
+
+
+def render_markdown(r: dict) -> str:
+    rec = r["recording"]
+    out = ["# Two-way faucet: draft-and-verify on multimodal demonstrations (`benchmarks/multimodal_faucet.py`)", "",
+           f"Machine: {common.machine_line(r['machine'])}.", "",
+           f"Recording: {rec['episodes']} episodes ({rec['modes'].count('open')} open, {rec['modes'].count('close')} "
+           f"close; {rec['frames']} frames), the last {r['held_out']} not trained on; instruction "
+           f"\"{r['instruction']}\" for both. Closed loop on evaluation seeds; at each chunk boundary both "
+           "scripted experts label the next H actions from the policy's own state; a chunk's error is to the "
+           "nearer of the two (raw action units).", ""]
+    for budget, b in r["budgets"].items():
+        out += [f"## {budget} training steps", "", success_table(b), "",
+                "Paired differences, points (95% CI over seeds): " + ", ".join(
+                    f"{k} {_pts(v)}" for k, v in b["paired"].items()) + ".", "",
+                f"Ranking over every run's chunk boundaries ({b['chunks']} chunks; the same M drafts per rule; "
+                f"random draft {b['random_mse']:.4f}; drafts split between the modes at {100 * b['split_chunks']:.0f}% "
+                f"of chunks, open share at the first chunk {b['first_chunk_open_share']:.2f}):", "",
+                ranking_table(b), ""]
+    return "\n".join(out)
+
+
+def readme_summary(r: dict) -> str:
+    lines = [f"[Full report](benchmarks/results/multimodal_faucet.md); machine: {common.machine_line(r['machine'])}.",
+             ""]
+    for budget, b in r["budgets"].items():
+        succ = ", ".join(f"`{f}` {row['successes']}/{row['episodes']}" for f, row in b["success"].items())
+        lines += [f"**{budget} steps**: {succ}; " + ", ".join(f"{k} {_pts(v)}" for k, v in b["paired"].items())
+                  + " points. Nearest-mode chunk MSE minus a random draft: " + ", ".join(
+                      f"`{k}` {_mse_ci(v)}" for k, v in b["ranking"].items()) + ".", ""]
+    return "\n".join(lines)
+
+
+def plot(r: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    budgets = list(r["budgets"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    width = 0.8 / len(FOLLOW)
+    for i, f in enumerate(FOLLOW):
+        xs, ys, lo, hi = [], [], [], []
+        for j, b in enumerate(budgets):
+            row = r["budgets"][b]["success"].get(f)
+            if row:
+                xs.append(j + (i - len(FOLLOW) / 2 + 0.5) * width)
+                ys.append(100 * row["success_rate"])
+                lo.append(100 * (row["success_rate"] - row["ci95"][0]))
+                hi.append(100 * (row["ci95"][1] - row["success_rate"]))
+        axes[0].bar(xs, ys, width, yerr=[lo, hi], capsize=3, label=f)
+        for j, b in enumerate(budgets):
+            v = r["budgets"][b]["ranking"][f]
+            axes[1].errorbar([j + (i - len(FOLLOW) / 2 + 0.5) * width], [v["minus_random"]],
+                             yerr=[[v["minus_random"] - v["ci95_episodes"][0]], [v["ci95_episodes"][1] - v["minus_random"]]],
+                             fmt="o", color=f"C{i}", capsize=3)
+    for ax in axes:
+        ax.set_xticks(range(len(budgets)), [f"{b} steps" for b in budgets])
+    axes[0].set_ylabel("episodes solved, % (95% Wilson CI)")
+    axes[0].set_title("closed loop: which chunk is executed")
+    axes[0].legend(fontsize=8)
+    axes[1].axhline(0, color="k", lw=0.8)
+    axes[1].set_ylabel("nearest-mode chunk MSE minus a random draft")
+    axes[1].set_title("ranking the same drafts (< 0: better than random)")
+    fig.suptitle(f"Two-way faucet (\"{r['instruction']}\"): open or close, either succeeds; the mean of both fails")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def parse_args(argv=None):
+    import verify_extensions as ve
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["record", "train", "head", "eval", "report", "all"])
+    p.add_argument("--out", type=Path, default=Path("outputs/multimodal_faucet"))
+    p.add_argument("--steps", type=int, default=STEPS, help="training steps (the last checkpoint)")
+    p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
+    p.add_argument("--budget", type=int, default=None, help="eval: the checkpoint (default --steps)")
+    p.add_argument("--follow", choices=list(FOLLOW), default="first", help="eval: the executed rule")
+    p.add_argument("--episodes", type=int, default=60, help="eval: seeds from --start-seed")
+    p.add_argument("--start-seed", type=int, default=1000)
+    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--num-drafts", type=int, default=8)
+    p.add_argument("--image-size", type=int, default=128)
+    ve.add_head_training_args(p)
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
+                   help="README whose MULTIMODAL-FAUCET block `report` rewrites ('' to skip)")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    warnings.filterwarnings("ignore", message="Constant", category=UserWarning)  # every MetaWorld expert warns
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.stage in ("record", "all"):
+        stage_record(args.out)
+    if args.stage in ("train", "all"):
+        stage_train(args.out, args.steps, args.save_freq)
+    if args.stage in ("head", "all"):
+        stage_head(args.out, args)
+    if args.stage == "eval":
+        stage_eval(args.out, args)
+    if args.stage == "all":
+        for follow in FOLLOW:
+            args.follow = follow
+            if not eval_path(args.out, args.budget or args.steps, follow).exists():
+                stage_eval(args.out, args)
+    if args.stage in ("report", "all"):
+        stage_report(args.out, args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

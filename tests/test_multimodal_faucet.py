@@ -1,0 +1,115 @@
+"""benchmarks/multimodal_faucet.py's task: the premise of the benchmark (either expert solves it, the mean of the
+two does not), its success rule against MetaWorld's own, the labels of both modes, and the report's pairing."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import multimodal_faucet as mf  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore:Constant:UserWarning")
+
+
+@pytest.fixture(scope="module")
+def menv():
+    env = mf.make_env()
+    yield env
+    env.close()
+
+
+def _run(menv, seed: int, act, steps: int) -> tuple[int | None, dict]:
+    from lerobot_policy_advla.demo.metaworld_data import _reset
+
+    obs = _reset(menv, seed)
+    for t in range(steps):
+        obs, _, _, _, info = menv._env.step(np.clip(act(obs), -1, 1).astype(np.float32))
+        if info["success"]:
+            return t + 1, info
+    return None, info
+
+
+def test_each_seeds_expert_solves_the_two_way_faucet_and_the_mean_of_both_experts_does_not(menv):
+    """The benchmark's premise, measured: seed 0's expert turns the handle open, seed 1's closed, each within 100
+    steps; executing the average of the two experts' actions from the same states solves neither seed in 150
+    (it pushes the handle from above and turns it neither way). A success rule that counted one mode only, or
+    an expert that ignored the seed's mode, fails the first two asserts."""
+    expert = menv.expert_policy
+    for seed, mode in ((0, "open"), (1, "close")):
+        steps, info = _run(menv, seed, expert.get_action, 100)
+        assert menv._env.mode == mode and steps is not None and steps < 100
+        assert min(info["open_to_goal"], info["close_to_goal"]) <= mf.SUCCESS_RADIUS
+        assert info[f"{mode}_to_goal"] < info[f"{mf.MODES[1 - mf.MODES.index(mode)]}_to_goal"]
+
+    def mean_of_modes(obs):
+        out = []
+        for m in mf.MODES:
+            expert.mode = m
+            out.append(np.clip(expert.get_action(obs), -1, 1))
+        expert.mode = None
+        return np.mean(out, 0)
+
+    for seed in (0, 1):
+        assert _run(menv, seed, mean_of_modes, 150)[0] is None
+
+
+@pytest.mark.parametrize("task", ["faucet-open-v3", "faucet-close-v3"])
+def test_goal_distances_are_each_faucet_envs_own_success_distance(task):
+    """`goal_distances` restates the two envs' success rules (different handle sites and offsets); after 30 expert
+    steps (the handle moving) each mode's distance equals MetaWorld's `obj_to_target` in that mode's own env to
+    1e-9, against a signal of centimetres. Swapping the sites or dropping the open env's offset breaks it by > 1 cm."""
+    from lerobot_policy_advla.demo.metaworld_data import _expert_action, _make_recording_env, _reset
+
+    env = _make_recording_env(task)
+    obs = _reset(env, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(30):
+            obs, _, _, _, info = env._env.step(_expert_action(env, obs))
+    mode = "open" if "open" in task else "close"
+    d = mf.goal_distances(env._env)
+    assert info["obj_to_target"] > 0.02
+    assert d[mode] == pytest.approx(info["obj_to_target"], abs=1e-9)
+    env.close()
+
+
+def test_labels_of_both_modes_differ_and_leave_the_state_unchanged(menv):
+    """From one state the two experts' next 20 actions point opposite ways in x; labelling twice gives the same
+    chunks (the snapshot restores the state) and the expert is back on the seed's mode afterwards."""
+    from lerobot_policy_advla.demo.metaworld_data import _reset
+
+    obs = _reset(menv, 4)
+    for _ in range(5):
+        obs, *_ = menv._env.step(menv.expert_policy.get_action(obs))
+    first = mf.label_chunks(menv, obs, 20)
+    second = mf.label_chunks(menv, obs, 20)
+    for m in mf.MODES:
+        np.testing.assert_array_equal(first[m], second[m])
+    assert np.sign(first["open"][0, 0]) == -np.sign(first["close"][0, 0])
+    assert menv.expert_policy.mode is None and menv._env.mode == "open"
+
+
+def _run_file(follow: str, seeds: list[int], success: list[bool]) -> dict:
+    eps = [{"seed": s, "success": ok, "turned": "open" if ok else None, "mode_switches": 0, "steps": 10}
+           for s, ok in zip(seeds, success, strict=True)]
+    rows = [{"episode": i, "step": 0, "random": 1.0, "open_share": 0.5, **{r: 1.0 for r in mf.FOLLOW}}
+            for i in range(len(seeds))]
+    return {"follow": follow, "episodes": eps, "rows": rows, "seconds": 1.0}
+
+
+def test_report_pairs_rules_by_seed_not_by_position():
+    """`paper` ran its seeds in reverse order and solved exactly the seeds `first` solved: paired by seed the
+    difference is 0 with a point interval; by position (the bug) it would be -1/0/+1 per seed."""
+    seeds = [1000, 1001, 1002]
+    runs = {"first": _run_file("first", seeds, [True, False, False]),
+            "paper": _run_file("paper", seeds[::-1], [False, False, True])}
+    b = mf.budget_summary(runs)
+    d = b["paired"]["paper - first"]
+    assert d["n"] == 3 and d["points"] == 0 and d["ci95_points"] == [0, 0]
+    assert b["success"]["paper"]["successes"] == 1
