@@ -60,6 +60,8 @@ STEPS, SAVE_FREQ = 2000, 1000
 FOLLOW = {"first": "the first draft (`diffusion`)", "paper": "the paper's perplexity argmin (`adv`)",
           "mean": "the drafts' mean (`draft_mean`)", "consensus": "the draft nearest the others (`consensus`)",
           "oracle": "the draft nearest either expert's label (an upper bound for any verifier of these drafts)",
+          "coherent": "the draft nearest the last executed chunk's unexecuted steps (BID-style backward coherence); "
+                      "the verifier picks an episode's first chunk",
           "head": "the learned head's pick (`verify_head=value`, trained alone on the demonstrations, no LM pass)"}
 
 
@@ -236,13 +238,17 @@ def eval_path(out: Path, budget: int, follow: str) -> Path:
     return out / "eval" / f"{budget:06d}" / f"{follow}.json"
 
 
-def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray) -> dict[str, int]:
-    """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error."""
+def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
+    """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error;
+    tail (T, A): the executed chunk's unexecuted steps, normalized (None at an episode's first chunk)."""
     from lerobot_policy_advla.verifier import consensus_scores, select_drafts
 
-    paper = select_drafts(model.verify(prefix, drafts), "argmin").index  # the policy's `adv` rule
-    out = {"first": 0, "paper": int(paper[0]), "consensus": int(consensus_scores(drafts)[0].argmax()),
+    paper = int(select_drafts(model.verify(prefix, drafts), "argmin").index[0])  # the policy's `adv` rule
+    out = {"first": 0, "paper": paper, "consensus": int(consensus_scores(drafts)[0].argmax()),
            "oracle": int(err.argmin())}
+    # backward coherence (BID-style): the draft that continues what the last chunk would have done next; the
+    # episode's first chunk has no past, so the verifier picks it
+    out["coherent"] = paper if tail is None else int(((drafts[0, :, : len(tail)] - tail) ** 2).mean((1, 2)).argmin())
     if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
         out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
     return out
@@ -259,7 +265,7 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
     H, A, M = cfg.chunk_size, cfg.action_feature.shape[0], args.num_drafts
     raw_obs = _reset(menv, seed)
     gen = torch.Generator().manual_seed(seed)
-    rows, success, step = [], False, 0
+    rows, success, step, tail = [], False, 0, None
     while step < args.max_steps and not success:
         batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, INSTRUCTION))
         prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
@@ -270,13 +276,14 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
         err, near = per_mode.min(0), per_mode.argmin(0)  # (M,): error to the nearest mode, which mode
         mean = raw.mean(0)  # (H, A)
         mean_per_mode = np.array([((mean - labels[m]) ** 2).mean() for m in MODES])
-        chosen = picks(model, prefix, drafts, err)
+        chosen = picks(model, prefix, drafts, err, tail)
         row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()),
                "open_share": float((near == 0).mean()), "mode_gap": float(((labels["open"] - labels["close"]) ** 2).mean()),
                **{r: float(err[i]) for r, i in chosen.items()}, **{f"mode {r}": MODES[near[i]] for r, i in chosen.items()}}
         row["mode mean"] = MODES[int(mean_per_mode.argmin())]
         rows.append(row)
         chunk = mean if args.follow == "mean" else raw[chosen[args.follow]]
+        tail = (drafts[0].mean(0) if args.follow == "mean" else drafts[0, chosen[args.follow]])[cfg.n_action_steps:]
         raw_obs, n, success = ov.execute(menv, raw_obs, chunk[: cfg.n_action_steps])
         step += n
     d = goal_distances(menv._env)
@@ -481,7 +488,9 @@ def plot(r: dict, path: Path) -> None:
                 hi.append(100 * (row["ci95"][1] - row["success_rate"]))
         axes[0].bar(xs, ys, width, yerr=[lo, hi], capsize=3, label=f)
         for j, b in enumerate(budgets):
-            v = r["budgets"][b]["ranking"][f]
+            v = r["budgets"][b]["ranking"].get(f)
+            if v is None:
+                continue
             axes[1].errorbar([j + (i - len(FOLLOW) / 2 + 0.5) * width], [v["minus_random"]],
                              yerr=[[v["minus_random"] - v["ci95_episodes"][0]], [v["ci95_episodes"][1] - v["minus_random"]]],
                              fmt="o", color=f"C{i}", capsize=3)
