@@ -18,7 +18,7 @@ TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, rand
 
 InferenceMode = Literal["adv", "diffusion", "ar"]
 Selection = Literal[
-    "argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean", "fused"
+    "argmin", "kth", "random", "first", "verified_consensus", "verified_mean", "draft_mean", "fused", "coherent"
 ]
 VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
@@ -110,7 +110,10 @@ class ADVLAConfig(PreTrainedConfig):
             ``verified_mean`` (the mean of the better half by perplexity: not one of the drafts), ``draft_mean``
             (the mean of all M drafts, no verification pass: a baseline that averages the drafter's noise),
             ``fused`` (drafter masked/both: the highest verifier score + `fusion_weight` * the drafter's own
-            confidence; see `fusion_weight`).
+            confidence; see `fusion_weight`), ``coherent`` (ours, BID-style backward coherence: an episode's
+            first chunk by the verifier (argmin), every later one the draft nearest the previous chunk's
+            unexecuted steps, `verifier.coherence_distances`, with no verify pass; needs n_action_steps <
+            chunk_size; the policy remembers the tail between `select_action` calls until `reset()`).
         selection_k: K for ``kth`` (1 = argmin).
         verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
             paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the
@@ -332,12 +335,34 @@ class ADVLAConfig(PreTrainedConfig):
                 f"`selection_k` must be <= `num_drafts` for selection='kth'. Got selection_k={self.selection_k}, "
                 f"num_drafts={self.num_drafts}; raise --policy.num_drafts or lower --policy.selection_k."
             )
+        if self.selection == "coherent":
+            self._validate_coherent()
         if self.image_size is not None:
             _check_positive("image_size", self.image_size)
         if not self.vlm_model_name:
             raise ValueError("`vlm_model_name` must be a Hub id, a local folder or 'tiny'. Got an empty string.")
         self._validate_masked_drafter()
         self._validate_verify_extensions()
+
+    def _validate_coherent(self) -> None:
+        if self.n_action_steps >= self.chunk_size:
+            raise ValueError(
+                "selection='coherent' picks the draft nearest the previous chunk's unexecuted steps, and with "
+                f"n_action_steps={self.n_action_steps} >= chunk_size={self.chunk_size} nothing is left unexecuted. "
+                "Lower --policy.n_action_steps (e.g. chunk_size // 2) or pick another --policy.selection."
+            )
+        if self.action_frame != "absolute":
+            raise ValueError(
+                f"selection='coherent' compares a draft with the previous chunk's tail, which needs one action frame "
+                f"for both; action_frame={self.action_frame!r} makes each chunk relative to its own start state. "
+                "Use --policy.action_frame=absolute or pick another --policy.selection."
+            )
+        for name, bad in (("adaptive_drafts", self.adaptive_drafts), ("verify_rounds", self.verify_rounds)):
+            if bad:
+                raise ValueError(
+                    f"selection='coherent' does not combine with `{name}`={bad} (coherent chunks are chosen "
+                    f"without a verify pass). Set --policy.{name}=0 or pick another --policy.selection."
+                )
 
     def _validate_masked_drafter(self) -> None:
         _check_choice("drafter", self.drafter, Drafter)

@@ -35,8 +35,8 @@ from .expert import ActionExpert, ExpertContext, context_layers
 from .image_ops import resize_with_pad
 from .masked_head import MaskedActionHead
 from .textual_fast import make_codec
-from .verifier import (draft_errors, draft_spread, fused_scores, relative_error_loss, select_drafts,
-                       sequence_scores, token_logprobs)
+from .verifier import (coherence_distances, draft_errors, draft_spread, fused_scores, relative_error_loss,
+                       select_drafts, sequence_scores, token_logprobs)
 from .verify_head import DraftValueHead
 
 logger = logging.getLogger(__name__)
@@ -606,9 +606,14 @@ class ADVLAModel(nn.Module):
         num_drafts: int | None = None,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        coherence_tail: Tensor | None = None,
         **rtc_kwargs,
     ) -> ADVLAOutput:
-        """Draft, render, verify, select (`adv`); or one draft (`diffusion`); or constrained AR decoding (`ar`)."""
+        """Draft, render, verify, select (`adv`); or one draft (`diffusion`); or constrained AR decoding (`ar`).
+
+        coherence_tail (B, T, A), normalized: the previous chunk's unexecuted steps; with selection='coherent' the
+        draft nearest it runs and no verify pass is made (None: an episode's first chunk, verified as argmin).
+        """
         c = self.config
         mode = mode or c.inference_mode
         # 1. prefill the VLM once: KV cache, f_c and the expert's cross-attention K/V
@@ -629,7 +634,7 @@ class ADVLAModel(nn.Module):
         if mode == "diffusion":
             return ADVLAOutput(actions=drafts[:, 0], drafts=drafts, confidence=confidence)
         # 3-5. render, verify all drafts in one pass over the cached prefix, select the continuous chunk
-        out = self._verify_and_select(prefix, drafts, generator, confidence=confidence)
+        out = self._verify_and_select(prefix, drafts, generator, confidence=confidence, coherence_tail=coherence_tail)
         out.confidence = confidence
         return out
 
@@ -677,10 +682,14 @@ class ADVLAModel(nn.Module):
         return pool, pool_scores, pool_head
 
     def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None,
-                           confidence: Tensor | None = None) -> ADVLAOutput:
+                           confidence: Tensor | None = None, coherence_tail: Tensor | None = None) -> ADVLAOutput:
         B, M = drafts.shape[:2]
         if self.config.selection == "draft_mean":  # no verification: the mean of the M drafts (a baseline)
             return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=torch.full((B,), M, device=drafts.device))
+        if self.config.selection == "coherent" and coherence_tail is not None:  # continue the last chunk, no verify
+            index = coherence_distances(drafts, coherence_tail.to(drafts.device)).argmin(1)  # (B,)
+            return ADVLAOutput(actions=drafts[torch.arange(B, device=drafts.device), index], drafts=drafts,
+                               chosen=index, num_drafted=torch.full((B,), M, device=drafts.device), verify_passes=0)
         scores, head = self.score_drafts(prefix, drafts)  # (B, M)
         passes = int(self.config.verify_lm)
         if self.config.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
@@ -688,7 +697,7 @@ class ADVLAModel(nn.Module):
             passes *= 1 + self.config.verify_rounds
             M = drafts.shape[1]
         num_drafted = torch.full((B,), M, device=drafts.device)
-        rule = "argmin" if self.config.selection in ("verified_mean", "fused") else self.config.selection
+        rule = "argmin" if self.config.selection in ("verified_mean", "fused", "coherent") else self.config.selection
         if self.config.selection == "fused":  # verifier + fusion_weight * the drafter's own confidence
             if confidence is None:
                 raise ValueError("selection='fused' needs the drafts' confidence (draft_with_confidence).")
@@ -951,6 +960,7 @@ class ADVLAPolicy(PreTrainedPolicy):
         from .relative_actions import reset_chunk_anchors
 
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._coherence_tail: Tensor | None = None  # selection='coherent': the last chunk's unexecuted steps
         self.episode_ar_fallbacks = None
         reset_chunk_anchors()  # lerobot-eval resets the policy, not the postprocessor: drop stale chunk anchors
 
@@ -1032,12 +1042,17 @@ class ADVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             generator: torch.Generator | None = None, **kwargs) -> Tensor:
-        """(B, chunk_size, A) normalized actions; diagnostics of the call in `self.last_diagnostics`."""
+                             generator: torch.Generator | None = None, coherence_tail: Tensor | None = None,
+                             **kwargs) -> Tensor:
+        """(B, chunk_size, A) normalized actions; diagnostics of the call in `self.last_diagnostics`.
+
+        coherence_tail (B, T, A): the previous chunk's unexecuted steps, for selection='coherent' (`select_action`
+        passes its own; None = an episode's first chunk)."""
         self.eval()
         ids, mask = self._prompt(batch)
         rtc = {k: kwargs[k] for k in ("inference_delay", "prev_chunk_left_over", "execution_horizon") if k in kwargs}
-        out = self.model.sample_actions(self._images(batch), ids, mask, noise=noise, generator=generator, **rtc)
+        out = self.model.sample_actions(self._images(batch), ids, mask, noise=noise, generator=generator,
+                                        coherence_tail=coherence_tail, **rtc)
         self.last_diagnostics = self._diagnostics(out)
         if out.fallback is not None:
             self._count_ar_fallbacks(out.fallback)
@@ -1085,8 +1100,13 @@ class ADVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None, **kwargs) -> Tensor:
         if not self._action_queue:
-            chunk = self.predict_action_chunk(batch, noise=noise, **kwargs)[:, : self.config.n_action_steps]
-            self._action_queue.extend(chunk.transpose(0, 1))  # n_action_steps x (B, A)
+            n = self.config.n_action_steps
+            if self.config.selection == "coherent":
+                kwargs["coherence_tail"] = self._coherence_tail
+            full = self.predict_action_chunk(batch, noise=noise, **kwargs)  # (B, H, A)
+            if self.config.selection == "coherent":  # what this chunk would do after its executed steps
+                self._coherence_tail = full[:, n:]
+            self._action_queue.extend(full[:, :n].transpose(0, 1))  # n_action_steps x (B, A)
         return self._action_queue.popleft()
 
     def _diagnostics(self, out: ADVLAOutput) -> dict[str, float | list]:
@@ -1099,6 +1119,8 @@ class ADVLAPolicy(PreTrainedPolicy):
                 margin=out.margin.tolist(),
                 chosen_perplexity=ppl.gather(1, out.chosen[:, None]).squeeze(1).tolist(),
             )
+        elif out.chosen is not None:  # chosen without a verify pass (selection='coherent' after the first chunk)
+            d.update(chosen=out.chosen.tolist(), selected_by="coherence")
         if out.valid is not None:
             d.update(ar_valid=out.valid.tolist(), ar_texts=out.texts)
         if out.num_drafted is not None:

@@ -157,6 +157,21 @@ def draft_spread(drafts: Tensor) -> Tensor:
     return pairwise_sq_distances(drafts).sum((1, 2)) / (M * (M - 1))
 
 
+def coherence_distances(drafts: Tensor, tail: Tensor) -> Tensor:
+    """How far each draft departs from what the robot was about to do (backward coherence, BID-style; ours).
+
+    drafts (B, M, H, A) start at the step where the previous chunk's execution stopped; tail (B, T, A), T <= H,
+    is that chunk's unexecuted rest, step j of the tail and step j of a draft being the same time step. Returns
+    the mean squared distance over those T steps, (B, M): 0 for a draft that continues the tail exactly.
+    """
+    B, M, H, A = drafts.shape
+    if tail.ndim != 3 or tail.shape[0] != B or tail.shape[-1] != A or not 1 <= tail.shape[1] <= H:
+        raise ValueError(f"tail must be (B={B}, T, A={A}) with 1 <= T <= H={H} (the previous chunk's unexecuted "
+                         f"steps); got {tuple(tail.shape)}.")
+    T = tail.shape[1]
+    return (drafts[:, :, :T].float() - tail.float()[:, None]).pow(2).mean((2, 3))
+
+
 def draft_errors(drafts: Tensor, target: Tensor, is_pad: Tensor | None = None) -> Tensor:
     """Mean squared error of every draft to the demonstrated chunk over its valid steps.
 

@@ -1,0 +1,104 @@
+"""`selection='coherent'` (BID-style backward coherence, ours): an episode's first chunk by the verifier, every later
+one the draft nearest the previous chunk's unexecuted steps, with no verify pass (benchmarks/multimodal_faucet.py
+measures it against the paper's rule on two-mode demonstrations)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import ACTION_DIM, randomize_expert, raw_batch, tiny_config
+
+from lerobot_policy_advla import make_advla_pre_post_processors
+from lerobot_policy_advla.verifier import coherence_distances
+
+
+def test_coherence_distances_compare_tail_step_j_with_draft_step_j():
+    """Draft 0 starts with the tail (what the robot was about to do), draft 1 *ends* with it: the tail's step j is
+    the draft's step j, so draft 0 is nearest (distance 0). Comparing the tail with the drafts' last T steps
+    (a shifted alignment, the bug) picks draft 1 instead."""
+    g = torch.Generator().manual_seed(0)
+    H, T = 6, 3
+    tail = torch.randn(1, T, 2, generator=g)
+    drafts = torch.randn(1, 3, H, 2, generator=g)
+    drafts[0, 0, :T] = tail[0]
+    drafts[0, 1, H - T:] = tail[0]
+    d = coherence_distances(drafts, tail)
+    assert d.shape == (1, 3) and d[0, 0] == 0 and int(d.argmin()) == 0
+    shifted = (drafts[:, :, H - T:] - tail[:, None]).pow(2).mean((2, 3))
+    assert int(shifted.argmin()) == 1
+    with pytest.raises(ValueError, match=r"tail must be \(B=1, T, A=2\) with 1 <= T <= H=6"):
+        coherence_distances(drafts, torch.zeros(1, H + 1, 2))
+    with pytest.raises(ValueError, match="tail must be"):
+        coherence_distances(drafts, torch.zeros(2, T, 2))
+
+
+@pytest.fixture(scope="module")
+def coherent_policy():
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    torch.manual_seed(0)
+    cfg = tiny_config(selection="coherent", num_drafts=6)
+    policy = ADVLAPolicy(cfg).eval()
+    randomize_expert(policy.model.expert, std=0.3, seed=1)  # zero-init out_proj would return the noise itself
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    return policy, pre(raw_batch(1, cfg.chunk_size, seed=3))
+
+
+def _drafts(policy, batch, noise):
+    m = policy.model
+    prefix = m.prefill(policy._images(batch), *policy._prompt(batch))
+    return prefix, m.draft(prefix, noise.shape[1], noise=noise)  # (1, M, H, A)
+
+
+@torch.no_grad()
+def test_coherent_policy_verifies_the_first_chunk_then_continues_the_tail_until_reset(coherent_policy):
+    """Over three chunk boundaries of `select_action`: chunk 1 is the verifier's argmin (a verify pass ran);
+    chunk 2 is the draft nearest chunk 1's unexecuted steps, chosen without a verify pass, and is *not* the draft
+    the verifier would pick (so ignoring the tail fails), nor the one a tail shifted by one step picks; after `reset()` the memory is gone and the first chunk
+    is verified again (a policy that kept the tail across episodes fails the last asserts)."""
+    policy, batch = coherent_policy
+    cfg, m = policy.config, policy.model
+    n, H, M = cfg.n_action_steps, cfg.chunk_size, cfg.num_drafts
+    g = torch.Generator().manual_seed(1)
+    noises = [torch.randn(1, M, H, ACTION_DIM, generator=g) for _ in range(3)]
+
+    def run_chunk(noise):
+        first = policy.select_action(batch, noise=noise)
+        diag = dict(policy.last_diagnostics)
+        rest = [policy.select_action(batch) for _ in range(n - 1)]
+        return torch.stack([first, *rest], 1), diag  # (1, n, A)
+
+    policy.reset()
+    prefix, d1 = _drafts(policy, batch, noises[0])
+    scores1 = m.verify(prefix, d1)
+    exec1, diag1 = run_chunk(noises[0])
+    assert "perplexity" in diag1 and diag1["chosen"] == [int(scores1.argmax())]
+    chunk1 = d1[0, diag1["chosen"][0]]  # (H, A)
+    torch.testing.assert_close(exec1[0], chunk1[:n])
+
+    _, d2 = _drafts(policy, batch, noises[1])
+    want = int(coherence_distances(d2, chunk1[None, n:]).argmin())
+    exec2, diag2 = run_chunk(noises[1])
+    assert diag2["selected_by"] == "coherence" and "perplexity" not in diag2 and diag2["chosen"] == [want]
+    assert want != int(m.verify(prefix, d2).argmax())  # the verifier alone would run another draft
+    assert want != int(coherence_distances(d2, chunk1[None, n - 1 : -1]).argmin())  # so would a tail shifted by 1
+    torch.testing.assert_close(exec2[0], d2[0, want, :n])
+
+    policy.reset()
+    _, d3 = _drafts(policy, batch, noises[2])
+    scores3 = m.verify(prefix, d3)
+    _, diag3 = run_chunk(noises[2])
+    assert "perplexity" in diag3 and diag3["chosen"] == [int(scores3.argmax())]
+    tail2 = d2[0, want, n:]
+    assert int(coherence_distances(d3, tail2[None]).argmin()) != int(scores3.argmax())  # a stale tail picks another
+
+
+@pytest.mark.parametrize("fields, match", [
+    (dict(n_action_steps=8), "nothing is left unexecuted"),
+    (dict(action_frame="chunk_relative"), "one action frame"),
+    (dict(adaptive_drafts=2), "adaptive_drafts"),
+    (dict(verify_rounds=1), "verify_rounds"),
+])
+def test_coherent_selection_refuses_settings_it_cannot_honour(fields, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_config(selection="coherent", **fields)
