@@ -234,8 +234,10 @@ def stage_head(out: Path, args) -> None:
 # ---- eval: closed loop, every rule's pick among the same drafts, errors to the nearest mode -----------------
 
 
-def eval_path(out: Path, budget: int, follow: str) -> Path:
-    return out / "eval" / f"{budget:06d}" / f"{follow}.json"
+def eval_path(out: Path, budget: int, follow: str, start_seed: int = 1000) -> Path:
+    """One eval run's file; runs on later seeds (another --start-seed) sit beside it and the report pools them."""
+    name = follow if start_seed == 1000 else f"{follow}_from{start_seed}"
+    return out / "eval" / f"{budget:06d}" / f"{name}.json"
 
 
 def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
@@ -305,7 +307,7 @@ def stage_eval(out: Path, args) -> dict:
     ckpt = head_dir(out, budget) if args.follow == "head" else checkpoint_dir(out, budget)
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint at {ckpt}: run the train stage (or pass --budget of a saved step)")
-    path = eval_path(out, budget, args.follow)
+    path = eval_path(out, budget, args.follow, args.start_seed)
     seeds = range(args.start_seed, args.start_seed + args.episodes)
     if set(seeds) & set(range(EPISODES * 3)):
         raise ValueError(f"evaluation seeds {seeds} overlap the recorded seeds (< {EPISODES * 3})")
@@ -345,14 +347,26 @@ BASELINE = "first"  # `diffusion`: every difference is against one draft, execut
 
 
 def load_runs(out: Path) -> dict[int, dict[str, dict]]:
-    """{budget: {follow: eval summary}} of every eval run on disk."""
+    """{budget: {follow: eval summary}} of every eval run on disk; runs of one rule on other seeds are pooled."""
     runs: dict[int, dict[str, dict]] = {}
     for path in sorted((out / "eval").glob("*/*.json")):
         r = json.loads(path.read_text())
-        runs.setdefault(r["budget"], {})[r["follow"]] = r
+        rs = runs.setdefault(r["budget"], {})
+        rs[r["follow"]] = pool_runs(rs[r["follow"]], r) if r["follow"] in rs else r
     if not runs:
         raise FileNotFoundError(f"no eval runs under {out / 'eval'}: run the eval stage first")
     return runs
+
+
+def pool_runs(a: dict, b: dict) -> dict:
+    """Two eval runs of one rule and checkpoint on disjoint seeds as one (episode indices of b shifted)."""
+    overlap = {e["seed"] for e in a["episodes"]} & {e["seed"] for e in b["episodes"]}
+    if overlap:
+        raise ValueError(f"{a['follow']} at {a['budget']}: seeds {sorted(overlap)[:5]} are in two eval files")
+    n = len(a["episodes"])
+    return {**a, "episodes": a["episodes"] + b["episodes"], "successes": a["successes"] + b["successes"],
+            "rows": a["rows"] + [{**x, "episode": x["episode"] + n} for x in b["rows"]],
+            "chunks": a["chunks"] + b["chunks"], "seconds": a["seconds"] + b["seconds"]}
 
 
 def budget_summary(runs: dict[str, dict]) -> dict:
@@ -545,7 +559,7 @@ def main(argv=None) -> int:
     if args.stage == "all":
         for follow in FOLLOW:
             args.follow = follow
-            if not eval_path(args.out, args.budget or args.steps, follow).exists():
+            if not eval_path(args.out, args.budget or args.steps, follow, args.start_seed).exists():
                 stage_eval(args.out, args)
     if args.stage in ("report", "all"):
         stage_report(args.out, args)

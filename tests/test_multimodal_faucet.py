@@ -113,3 +113,13 @@ def test_report_pairs_rules_by_seed_not_by_position():
     d = b["paired"]["paper - first"]
     assert d["n"] == 3 and d["points"] == 0 and d["ci95_points"] == [0, 0]
     assert b["success"]["paper"]["successes"] == 1
+
+
+def test_runs_on_later_seeds_pool_into_one_row_and_refuse_a_seed_twice():
+    a = {**_run_file("first", [1000, 1001], [True, False]), "budget": 2000, "successes": 1, "chunks": 2}
+    b = {**_run_file("first", [1060, 1061], [True, True]), "budget": 2000, "successes": 2, "chunks": 2}
+    pooled = mf.pool_runs(a, b)
+    assert [e["seed"] for e in pooled["episodes"]] == [1000, 1001, 1060, 1061] and pooled["successes"] == 3
+    assert [x["episode"] for x in pooled["rows"]] == [0, 1, 2, 3]  # b's episodes after a's: clusters stay apart
+    with pytest.raises(ValueError, match="in two eval files"):
+        mf.pool_runs(a, a)
