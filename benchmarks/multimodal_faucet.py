@@ -339,6 +339,44 @@ def stage_eval(out: Path, args) -> dict:
 
 
 
+LATENCY_VARIANTS = {"diffusion": {"inference_mode": "diffusion", "selection": "argmin"},
+                    "adv (paper)": {"inference_mode": "adv", "selection": "argmin"},
+                    "adv draft_mean": {"inference_mode": "adv", "selection": "draft_mean"},
+                    "adv coherent (a later chunk)": {"inference_mode": "adv", "selection": "coherent"}}
+
+
+def stage_latency(out: Path, args) -> dict:
+    """Per-chunk latency (batch 1, interleaved rounds, `verification_sweep.time_variants`) on held-out frames:
+    `diffusion`, the paper's `adv`, the drafts' mean and `coherent` on a chunk after the first (tail given, so
+    no verify pass; an episode's first chunk costs what `adv (paper)` does)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from verifier import load_policy
+
+    import verification_sweep as vs
+
+    budget = args.budget or args.steps
+    policy, pre = load_policy(checkpoint_dir(out, budget), "cpu")
+    cfg = policy.config
+    ds = LeRobotDataset(REPO_ID, root=out / "dataset", episodes=episode_split()[1])
+    batches = []
+    for i in np.linspace(0, len(ds) - 1, args.latency_frames).astype(int):
+        item = ds[int(i)]
+        batches.append({k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in item.items()
+                        if k in ("observation.image", "observation.state", "task")})
+    tail = torch.zeros(1, cfg.chunk_size - cfg.n_action_steps, cfg.action_feature.shape[0])
+    info = common.machine_info("cpu")
+    rows = vs.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts,
+                            sample_kwargs={"adv coherent (a later chunk)": {"coherence_tail": tail}})
+    base = rows["diffusion"]["median_ms"]
+    for r in rows.values():
+        r["median_vs_diffusion"] = r["median_ms"] / base
+    result = {"budget": budget, "frames": len(batches), "rounds": args.latency_rounds, "variants": rows,
+              "machine": common.finish_machine_info(info)}
+    common.write_json(out / "latency.json", result)
+    print(json.dumps({k: round(v["median_ms"], 1) for k, v in rows.items()}), flush=True)
+    return result
+
+
 # ---- report ------------------------------------------------------------------------------------------------
 
 README_BEGIN = "<!-- MULTIMODAL-FAUCET:BEGIN (benchmarks/multimodal_faucet.py report) -->"
@@ -415,6 +453,8 @@ def stage_report(out: Path, args) -> dict:
               "follow": FOLLOW, "instruction": INSTRUCTION, "held_out": HELD_OUT,
               "machine": next(iter(next(iter(runs.values())).values()))["machine"],
               "eval_seconds": {b: {f: r["seconds"] for f, r in rs.items()} for b, rs in runs.items()}}
+    if (out / "latency.json").exists():
+        result["latency"] = json.loads((out / "latency.json").read_text())
     stem = common.RESULTS_DIR / "multimodal_faucet"
     common.write_outputs(stem, result, render_markdown(result))
     plot(result, stem.with_suffix(".png"))
@@ -468,18 +508,47 @@ def render_markdown(r: dict) -> str:
                 f"random draft {b['random_mse']:.4f}; drafts split between the modes at {100 * b['split_chunks']:.0f}% "
                 f"of chunks, open share at the first chunk {b['first_chunk_open_share']:.2f}):", "",
                 ranking_table(b), ""]
-    return "\n".join(out)
+    return "\n".join([*out, latency_line(r), ""])
+
+
+def latency_line(r: dict) -> str:
+    lat = r.get("latency")
+    if not lat:
+        return ""
+    parts = [f"{k} {v['median_ms']:.0f} ms ({v['median_vs_diffusion']:.2f}x)" for k, v in lat["variants"].items()]
+    return (f"Latency per chunk at {lat['budget']} steps (median, batch 1, {lat['frames']} held-out frames x "
+            f"{lat['rounds']} interleaved rounds; {common.machine_line(lat['machine'])}): " + ", ".join(parts) + ".")
 
 
 def readme_summary(r: dict) -> str:
-    lines = [f"[Full report](benchmarks/results/multimodal_faucet.md); machine: {common.machine_line(r['machine'])}.",
-             ""]
-    for budget, b in r["budgets"].items():
-        succ = ", ".join(f"`{f}` {row['successes']}/{row['episodes']}" for f, row in b["success"].items())
-        lines += [f"**{budget} steps**: {succ}; " + ", ".join(f"{k} {_pts(v)}" for k, v in b["paired"].items())
-                  + " points. Nearest-mode chunk MSE minus a random draft: " + ", ".join(
-                      f"`{k}` {_mse_ci(v)}" for k, v in b["ranking"].items()) + ".", ""]
-    return "\n".join(lines)
+    """The README block: one row per executed rule, each budget's successes and its paired difference to `first`."""
+    budgets = list(r["budgets"])
+    header = ["executed chunk"]
+    for b in budgets:
+        header += [f"{b} steps: solved", f"minus `{BASELINE}`, points (95% CI)"]
+    header.append("mode switches / episode (" + " / ".join(str(b) for b in budgets) + ")")
+    rows = []
+    for f in FOLLOW:
+        if not any(f in r["budgets"][b]["success"] for b in budgets):
+            continue
+        row = [f"`{f}`: {FOLLOW[f]}"]
+        for b in budgets:
+            bb = r["budgets"][b]
+            s = bb["success"].get(f)
+            d = bb["paired"].get(f"{f} - {BASELINE}")
+            row += [f"{s['successes']}/{s['episodes']}" if s else "-", _pts(d) if d else "-"]
+        row.append(" / ".join(f"{r['budgets'][b]['modes'][f]['mode_switches_per_episode']:.1f}"
+                              if f in r["budgets"][b]["modes"] else "-" for b in budgets))
+        rows.append(row)
+    rank = [f"{b} steps: " + ", ".join(f"`{k}` {_mse_ci(v)}" for k, v in r["budgets"][b]["ranking"].items())
+            for b in budgets]
+    return "\n".join([
+        f"[Full report](benchmarks/results/multimodal_faucet.md); machine: {common.machine_line(r['machine'])}.", "",
+        "Closed loop on the same evaluation seeds for every rule (the first M = 8 drafts of each chunk come from the "
+        "same noise per seed), paired by seed:", "", common.markdown_table(header, rows), "",
+        "Ranking the same drafts at every chunk boundary of every run (nearest-mode chunk MSE minus a random draft, "
+        "raw action units, 95% CI over episodes; < 0 = better than `diffusion`): " + "; ".join(rank) + ".", "",
+        latency_line(r), ""])
 
 
 def plot(r: dict, path: Path) -> None:
@@ -526,7 +595,7 @@ def parse_args(argv=None):
     import verify_extensions as ve
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["record", "train", "head", "eval", "report", "all"])
+    p.add_argument("stage", choices=["record", "train", "head", "eval", "latency", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/multimodal_faucet"))
     p.add_argument("--steps", type=int, default=STEPS, help="training steps (the last checkpoint)")
     p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
@@ -537,6 +606,8 @@ def parse_args(argv=None):
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--latency-frames", type=int, default=32)
+    p.add_argument("--latency-rounds", type=int, default=3)
     ve.add_head_training_args(p)
     p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
                    help="README whose MULTIMODAL-FAUCET block `report` rewrites ('' to skip)")
@@ -561,6 +632,8 @@ def main(argv=None) -> int:
             args.follow = follow
             if not eval_path(args.out, args.budget or args.steps, follow, args.start_seed).exists():
                 stage_eval(args.out, args)
+    if args.stage == "latency" or (args.stage == "all" and not (args.out / "latency.json").exists()):
+        stage_latency(args.out, args)
     if args.stage in ("report", "all"):
         stage_report(args.out, args)
     return 0
