@@ -123,3 +123,38 @@ def test_runs_on_later_seeds_pool_into_one_row_and_refuse_a_seed_twice():
     assert [x["episode"] for x in pooled["rows"]] == [0, 1, 2, 3]  # b's episodes after a's: clusters stay apart
     with pytest.raises(ValueError, match="in two eval files"):
         mf.pool_runs(a, a)
+
+
+@pytest.mark.slow  # ~15 s: a policy, 3 chunk boundaries with rendering and 6 expert labels
+def test_one_closed_loop_episode_scores_every_rule_on_the_same_drafts(menv):
+    """The eval loop end to end with a tiny random-init policy (the recorder's camera key and 128 px frames):
+    every chunk boundary scores every rule, the executed rule's chunk is the one stepped, and the episode stops
+    at --max-steps. (A rule missing from a row would leave the report's ranking without it.)"""
+    import argparse
+
+    import torch
+    from helpers import randomize_expert
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_advla import make_advla_pre_post_processors
+    from lerobot_policy_advla.configuration_advla import ADVLAConfig
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    torch.manual_seed(0)
+    cfg = ADVLAConfig(device="cpu", chunk_size=8, n_action_steps=4, num_drafts=4, tiny_hidden_size=64,
+                      tiny_num_layers=2, tiny_num_heads=2, tiny_vision_hidden_size=32, tiny_vision_layers=1,
+                      tiny_image_size=32, expert_hidden_size=64, expert_num_layers=2, expert_num_heads=2,
+                      input_features={"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 128, 128)),
+                                      "observation.state": PolicyFeature(FeatureType.STATE, (4,))},
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))})
+    policy = ADVLAPolicy(cfg).eval()
+    randomize_expert(policy.model.expert, std=0.3)
+    pre, post = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    args = argparse.Namespace(num_drafts=4, image_size=128, max_steps=12, follow="coherent")
+    rows, ep = mf.rollout(policy, pre, post, menv, 1000, args)
+    assert len(rows) == 3 and ep["steps"] == 12 and not ep["success"]  # 3 chunks of 4 steps
+    for r in rows:
+        assert {*mf.FOLLOW} - {"head"} <= set(r) and r["oracle"] <= min(r["first"], r["paper"], r["coherent"])
+        assert r["oracle"] <= r["random"] and 0 <= r["open_share"] <= 1
+    executed = [r[f"mode {args.follow}"] for r in rows]
+    assert ep["mode_switches"] == sum(a != b for a, b in zip(executed, executed[1:], strict=False))
