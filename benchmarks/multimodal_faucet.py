@@ -408,24 +408,27 @@ def pool_runs(a: dict, b: dict) -> dict:
 
 
 def budget_summary(runs: dict[str, dict]) -> dict:
-    """Success per executed rule with paired differences (by seed), and the ranking over every run's chunks."""
+    """Success of each executed rule over the seeds it ran, paired differences over the seeds both rules ran
+    (by seed, never by position), and the ranking over every run's chunks."""
     import sim_success
 
     import verification_sweep as vs
 
     success, diffs, modes = {}, {}, {}
-    seeds = sorted(set.intersection(*[{e["seed"] for e in r["episodes"]} for r in runs.values()]))
     by_seed = {f: {e["seed"]: e for e in r["episodes"]} for f, r in runs.items()}
     for f in (f for f in FOLLOW if f in runs):
-        ok = [by_seed[f][s]["success"] for s in seeds]
-        eps = [by_seed[f][s] for s in seeds]
-        success[f] = sim_success.mode_row(ok, runs[f]["seconds"])
+        eps = [by_seed[f][s] for s in sorted(by_seed[f])]
+        success[f] = sim_success.mode_row([e["success"] for e in eps], runs[f]["seconds"],
+                                          seeds=[min(by_seed[f]), max(by_seed[f])])
         modes[f] = {"turned_open": sum(e["turned"] == "open" for e in eps),
                     "turned_close": sum(e["turned"] == "close" for e in eps),
                     "mode_switches_per_episode": float(np.mean([e["mode_switches"] for e in eps])),
+                    "mode_switches_solved": float(np.mean([e["mode_switches"] for e in eps if e["success"]] or [np.nan])),
+                    "mode_switches_failed": float(np.mean([e["mode_switches"] for e in eps if not e["success"]] or [np.nan])),
                     "steps_per_episode": float(np.mean([e["steps"] for e in eps]))}
     for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
         for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
+            seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
             diffs[f"{f} - {b}"] = sim_success.paired_difference(
                 [by_seed[f][s]["success"] for s in seeds], [by_seed[b][s]["success"] for s in seeds])
     rows = [{**x, "cluster": i * 10_000 + x["episode"]} for i, r in enumerate(runs.values()) for x in r["rows"]]
@@ -439,7 +442,7 @@ def budget_summary(runs: dict[str, dict]) -> dict:
         ranking[rule] = {"mse": float(np.mean([x[rule] for x in sub])), "minus_random": float(d.mean()),
                          "ci95_episodes": vs.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub)}
     split = (a["open_share"] > 0) & (a["open_share"] < 1)
-    return {"seeds": seeds, "success": success, "paired": diffs, "modes": modes, "ranking": ranking,
+    return {"success": success, "paired": diffs, "modes": modes, "ranking": ranking,
             "chunks": len(rows), "random_mse": float(a["random"].mean()),
             "split_chunks": float(split.mean()),
             "first_chunk_open_share": float(np.mean([x["open_share"] for x in rows if x["step"] == 0]))}
@@ -466,7 +469,7 @@ def stage_report(out: Path, args) -> dict:
 
 
 def _pts(d: dict) -> str:
-    return f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"
+    return f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}] (n={d['n']})"
 
 
 def _mse_ci(r: dict) -> str:
