@@ -384,6 +384,19 @@ README_END = "<!-- MULTIMODAL-FAUCET:END -->"
 BASELINE = "first"  # `diffusion`: every difference is against one draft, executed unverified
 
 
+def run_files(out: Path) -> list[dict]:
+    """One line per eval file: what ran, on which commit and load (the report lists them all)."""
+    rows = []
+    for path in sorted((out / "eval").glob("*/*.json")):
+        r = json.loads(path.read_text())
+        seeds = [e["seed"] for e in r["episodes"]]
+        rows.append({"file": str(path.relative_to(out)), "budget": r["budget"], "follow": r["follow"],
+                     "seeds": f"{min(seeds)}-{max(seeds)}", "solved": r["successes"], "episodes": len(seeds),
+                     "commit": r["machine"]["git_commit"], "load_1min_start": r["machine"]["load_avg_1min_start"],
+                     "seconds": round(r["seconds"])})
+    return rows
+
+
 def load_runs(out: Path) -> dict[int, dict[str, dict]]:
     """{budget: {follow: eval summary}} of every eval run on disk; runs of one rule on other seeds are pooled."""
     runs: dict[int, dict[str, dict]] = {}
@@ -454,7 +467,7 @@ def stage_report(out: Path, args) -> dict:
     result = {"budgets": {b: budget_summary(r) for b, r in sorted(runs.items())},
               "recording": {k: rec[k] for k in ("episodes", "frames", "seeds", "modes", "steps_to_success")},
               "follow": FOLLOW, "instruction": INSTRUCTION, "held_out": HELD_OUT,
-              "machine": next(iter(next(iter(runs.values())).values()))["machine"],
+              "machine": next(iter(next(iter(runs.values())).values()))["machine"], "runs": run_files(out),
               "eval_seconds": {b: {f: r["seconds"] for f, r in rs.items()} for b, rs in runs.items()}}
     if (out / "latency.json").exists():
         result["latency"] = json.loads((out / "latency.json").read_text())
@@ -497,7 +510,8 @@ def ranking_table(b: dict) -> str:
 def render_markdown(r: dict) -> str:
     rec = r["recording"]
     out = ["# Two-way faucet: draft-and-verify on multimodal demonstrations (`benchmarks/multimodal_faucet.py`)", "",
-           f"Machine: {common.machine_line(r['machine'])}.", "",
+           f"Machine (the first eval run's; every run's commit and load: the last table): "
+           f"{common.machine_line(r['machine'])}.", "",
            f"Recording: {rec['episodes']} episodes ({rec['modes'].count('open')} open, {rec['modes'].count('close')} "
            f"close; {rec['frames']} frames), the last {r['held_out']} not trained on; instruction "
            f"\"{r['instruction']}\" for both. Closed loop on evaluation seeds; at each chunk boundary both "
@@ -511,6 +525,10 @@ def render_markdown(r: dict) -> str:
                 f"random draft {b['random_mse']:.4f}; drafts split between the modes at {100 * b['split_chunks']:.0f}% "
                 f"of chunks, open share at the first chunk {b['first_chunk_open_share']:.2f}):", "",
                 ranking_table(b), ""]
+    out += ["## Eval runs", "", "Every file the tables pool (a rule's later seeds sit in a second file):", "",
+            common.markdown_table(["file", "seeds", "solved", "commit", "load (1 min) at start", "seconds"],
+                                  [[f"`{x['file']}`", x["seeds"], f"{x['solved']}/{x['episodes']}", x["commit"],
+                                    x["load_1min_start"], x["seconds"]] for x in r.get("runs", [])]), ""]
     return "\n".join([*out, latency_line(r), ""])
 
 
