@@ -452,8 +452,12 @@ def budget_summary(runs: dict[str, dict]) -> dict:
         if not sub:
             continue
         d = np.array([x[rule] - x["random"] for x in sub])
+        split = [x for x in sub if 0 < x["open_share"] < 1 and x["open_share"] != 0.5]
         ranking[rule] = {"mse": float(np.mean([x[rule] for x in sub])), "minus_random": float(d.mean()),
-                         "ci95_episodes": vs.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub)}
+                         "ci95_episodes": vs.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub),
+                         # where the drafts split between the modes: how often the pick is on the drafts' majority
+                         "majority_mode_share": float(np.mean([(x[f"mode {rule}"] == "open") == (x["open_share"] > 0.5)
+                                                               for x in split])) if split else float("nan")}
     split = (a["open_share"] > 0) & (a["open_share"] < 1)
     return {"success": success, "paired": diffs, "modes": modes, "ranking": ranking,
             "chunks": len(rows), "random_mse": float(a["random"].mean()),
@@ -496,15 +500,19 @@ def success_table(b: dict) -> str:
         rows.append([f"`{f}`: {FOLLOW[f]}", f"{row['successes']}/{row['episodes']}",
                      f"[{100 * row['ci95'][0]:.0f}, {100 * row['ci95'][1]:.0f}] %",
                      f"{m['turned_open']} / {m['turned_close']}", f"{m['mode_switches_per_episode']:.2f}",
+                     f"{m['mode_switches_solved']:.2f} / {m['mode_switches_failed']:.2f}",
                      f"{m['steps_per_episode']:.0f}"])
     return common.markdown_table(["executed chunk", "solved", "95% CI (Wilson)", "turned open / close",
-                                  "mode switches per episode", "steps per episode"], rows)
+                                  "mode switches per episode", "... solved / failed episodes", "steps per episode"],
+                                 rows)
 
 
 def ranking_table(b: dict) -> str:
     return common.markdown_table(
-        ["rule", "nearest-mode MSE", "minus a random draft (95% CI)"],
-        [[f"`{r}`", f"{v['mse']:.4f}", _mse_ci(v)] for r, v in b["ranking"].items()])
+        ["rule", "nearest-mode MSE", "minus a random draft (95% CI)",
+         "pick on the drafts' majority mode (chunks where they split)"],
+        [[f"`{r}`", f"{v['mse']:.4f}", _mse_ci(v), f"{100 * v['majority_mode_share']:.0f}%"]
+         for r, v in b["ranking"].items()])
 
 
 def render_markdown(r: dict) -> str:

@@ -385,7 +385,8 @@ def stage_report(args) -> dict:
     sims = [json.loads(p.read_text()) for p in stored if p.exists()]
     sims += [json.loads((work / f"sim_{n}.json").read_text()) for n in HEADS if (work / f"sim_{n}.json").exists()]
     table = by_seed(sims)
-    names = [n for n in ("adv", "diffusion", "adv_draft_mean", *(f"head {h}" for h in HEADS)) if n in table]
+    names = [n for n in ("adv", "diffusion", "adv_draft_mean", "adv_coherent", *(f"head {h}" for h in HEADS))
+             if n in table]  # adv_coherent: selection='coherent' on the same episodes (outputs/sweep_coherent)
     rows, diffs = paired_rows(table, names)
     info = common.machine_info("cpu")
     result = {"benchmark": "onpolicy_head", "steps": args.steps, "sim_files": [str(p) for p in stored],
@@ -557,8 +558,11 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", choices=["collect", "train", "rank", "sim", "report"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
-    p.add_argument("--pool", type=Path, nargs="*", default=[Path("outputs/sweep_seeds")],
-                   help="report: other sweep folders whose sim/ holds this budget on more seeds")
+    p.add_argument("--pool", type=Path, nargs="*", default=[Path("outputs/sweep_seeds"), Path("outputs/sweep_coherent")],
+                   help="report: other sweep folders whose sim/ holds this budget on more seeds or variants "
+                        "(sweep_coherent: `verification_sweep.py sim --out outputs/sweep_coherent --sim-budgets 1200 "
+                        "--sim-episodes 20 --variants 'adv_coherent=inference_mode:adv;selection:coherent'`, its "
+                        "train/ a link to the sweep's)")
     p.add_argument("--steps", type=int, default=1200, help="the sweep checkpoint (training budget)")
     p.add_argument("--heads", nargs="+", choices=HEADS, default=list(HEADS))
     p.add_argument("--round", type=int, choices=sorted(COLLECT_FILES), default=1, help="collect: the DAgger round")
