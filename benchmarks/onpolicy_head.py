@@ -431,7 +431,7 @@ def readme_summary(r: dict, stem: Path) -> str:
     out += [f"MetaWorld success, LeRobot's eval_policy ({n} paired (task, seed) episodes): " + ", ".join(
         f"{name} {m['successes']}/{m['episodes']}" for name, m in sim["modes"].items()) + "; " + ", ".join(
         f"{name} {pts(d)}" for name, d in sim["paired_differences"].items()
-        if name.startswith("head") or name == "adv - diffusion") + " points.", ""]
+        if name.startswith(("head", "adv_coherent")) or name == "adv - diffusion") + " points.", ""]
     if cl:
         out += ["The same episodes in the labelling harness, by executed chunk: " + ", ".join(
             f"{name} {m['successes']}/{m['episodes']}" for name, m in cl["modes"].items()) + "; minus `first`: "
