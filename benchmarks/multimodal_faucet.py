@@ -572,7 +572,8 @@ def readme_summary(r: dict) -> str:
     rank = [f"{b} steps: " + ", ".join(f"`{k}` {_mse_ci(v)}" for k, v in r["budgets"][b]["ranking"].items())
             for b in budgets]
     return "\n".join([
-        f"[Full report](benchmarks/results/multimodal_faucet.md); machine: {common.machine_line(r['machine'])}.", "",
+        f"[Full report](benchmarks/results/multimodal_faucet.md) (every eval file's commit and load); machine of the "
+        f"first eval run: {common.machine_line(r['machine'])}.", "",
         "Closed loop on the same evaluation seeds for every rule (the first M = 8 drafts of each chunk come from the "
         "same noise per seed), paired by seed:", "", common.markdown_table(header, rows), "",
         "Ranking the same drafts at every chunk boundary of every run (nearest-mode chunk MSE minus a random draft, "
