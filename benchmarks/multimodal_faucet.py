@@ -48,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla)
+import verification_sweep as vs  # noqa: E402
 
 logger = logging.getLogger("multimodal_faucet")
 SCENE = "faucet-open-v3"
@@ -160,10 +161,6 @@ def episode_split(n: int = EPISODES, held_out: int = HELD_OUT) -> tuple[list[int
     return list(range(n - held_out)), list(range(n - held_out, n))
 
 
-def checkpoint_dir(out: Path, step: int) -> Path:
-    return out / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
-
-
 def stage_record(out: Path, episodes: int = EPISODES) -> None:
     from lerobot_policy_advla.demo.metaworld_data import SUMMARY_FILE, _record_tasks
 
@@ -192,13 +189,10 @@ def train_command(out: Path, steps: int, save_freq: int) -> list[str]:
 
 
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
-    import verification_sweep as vs
-
-    if checkpoint_dir(out, steps).exists():
-        print(f"train: {checkpoint_dir(out, steps)} exists, kept")
+    if vs.checkpoint_dir(out, steps).exists():
+        print(f"train: {vs.checkpoint_dir(out, steps)} exists, kept")
         return
     vs._run_lerobot_train(train_command(out, steps, save_freq), out, "train")
-
 
 
 def head_dir(out: Path, budget: int) -> Path:
@@ -212,7 +206,7 @@ def stage_head(out: Path, args) -> None:
     import verify_extensions as ve
 
     budget = args.budget or args.steps
-    dest, ckpt = head_dir(out, budget), checkpoint_dir(out, budget)
+    dest, ckpt = head_dir(out, budget), vs.checkpoint_dir(out, budget)
     if dest.exists():
         print(f"head: {dest} exists, kept")
         return
@@ -243,14 +237,14 @@ def eval_path(out: Path, budget: int, follow: str, start_seed: int = 1000) -> Pa
 def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
     """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error;
     tail (T, A): the executed chunk's unexecuted steps, normalized (None at an episode's first chunk)."""
-    from lerobot_policy_advla.verifier import consensus_scores, select_drafts
+    from lerobot_policy_advla.verifier import coherence_distances, consensus_scores, select_drafts
 
     paper = int(select_drafts(model.verify(prefix, drafts), "argmin").index[0])  # the policy's `adv` rule
     out = {"first": 0, "paper": paper, "consensus": int(consensus_scores(drafts)[0].argmax()),
            "oracle": int(err.argmin())}
     # backward coherence (BID-style): the draft that continues what the last chunk would have done next; the
     # episode's first chunk has no past, so the verifier picks it
-    out["coherent"] = paper if tail is None else int(((drafts[0, :, : len(tail)] - tail) ** 2).mean((1, 2)).argmin())
+    out["coherent"] = paper if tail is None else int(coherence_distances(drafts, tail[None])[0].argmin())
     if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
         out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
     return out
@@ -301,10 +295,8 @@ def stage_eval(out: Path, args) -> dict:
     from tqdm import tqdm
     from verifier import load_policy
 
-    import verification_sweep as vs
-
     budget = args.budget or args.steps
-    ckpt = head_dir(out, budget) if args.follow == "head" else checkpoint_dir(out, budget)
+    ckpt = head_dir(out, budget) if args.follow == "head" else vs.checkpoint_dir(out, budget)
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint at {ckpt}: run the train stage (or pass --budget of a saved step)")
     path = eval_path(out, budget, args.follow, args.start_seed)
@@ -314,8 +306,6 @@ def stage_eval(out: Path, args) -> dict:
     info = common.machine_info("cpu")
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
-    if policy.config.n_action_steps > policy.config.chunk_size:
-        raise ValueError("n_action_steps exceeds chunk_size")
     menv = make_env()
     rows, episodes, t0 = [], [], time.perf_counter()
     for seed in tqdm(seeds, desc=f"eval {budget} {args.follow}"):
@@ -352,10 +342,8 @@ def stage_latency(out: Path, args) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from verifier import load_policy
 
-    import verification_sweep as vs
-
     budget = args.budget or args.steps
-    policy, pre = load_policy(checkpoint_dir(out, budget), "cpu")
+    policy, pre = load_policy(vs.checkpoint_dir(out, budget), "cpu")
     cfg = policy.config
     ds = LeRobotDataset(REPO_ID, root=out / "dataset", episodes=episode_split()[1])
     batches = []
@@ -424,8 +412,6 @@ def budget_summary(runs: dict[str, dict]) -> dict:
     """Success of each executed rule over the seeds it ran, paired differences over the seeds both rules ran
     (by seed, never by position), and the ranking over every run's chunks."""
     import sim_success
-
-    import verification_sweep as vs
 
     success, diffs, modes = {}, {}, {}
     by_seed = {f: {e["seed"]: e for e in r["episodes"]} for f, r in runs.items()}
