@@ -64,6 +64,9 @@ FOLLOW = {"first": "the first draft (`diffusion`)", "paper": "the paper's perple
           "coherent": "the draft nearest the last executed chunk's unexecuted steps (BID-style backward coherence); "
                       "the verifier picks an episode's first chunk",
           "head": "the learned head's pick (`verify_head=value`, trained alone on the demonstrations, no LM pass)"}
+FEWER_DRAFTS = (4, 2)  # `coherent` with M = m: the first m of the same drafts (drafts are independent rows)
+FOLLOW.update({f"coherent_m{m}": f"`coherent` with M = {m} drafts (the first {m} of the same drafts; the first "
+                                 f"chunk by perplexity among those {m})" for m in FEWER_DRAFTS})
 
 
 # ---- the task ----------------------------------------------------------------------------------------------
@@ -239,12 +242,16 @@ def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tens
     tail (T, A): the executed chunk's unexecuted steps, normalized (None at an episode's first chunk)."""
     from lerobot_policy_advla.verifier import coherence_distances, consensus_scores, select_drafts
 
-    paper = int(select_drafts(model.verify(prefix, drafts), "argmin").index[0])  # the policy's `adv` rule
+    scores = model.verify(prefix, drafts)  # (1, M): each draft's own score (drafts are independent rows)
+    paper = int(select_drafts(scores, "argmin").index[0])  # the policy's `adv` rule
     out = {"first": 0, "paper": paper, "consensus": int(consensus_scores(drafts)[0].argmax()),
            "oracle": int(err.argmin())}
     # backward coherence (BID-style): the draft that continues what the last chunk would have done next; the
-    # episode's first chunk has no past, so the verifier picks it
-    out["coherent"] = paper if tail is None else int(coherence_distances(drafts, tail[None])[0].argmin())
+    # episode's first chunk has no past, so the verifier picks it. With M = m: the same rule on the first m drafts
+    for name, m in (("coherent", drafts.shape[1]), *((f"coherent_m{m}", m) for m in FEWER_DRAFTS)):
+        if m <= drafts.shape[1]:
+            out[name] = (int(select_drafts(scores[:, :m], "argmin").index[0]) if tail is None
+                         else int(coherence_distances(drafts[:, :m], tail[None])[0].argmin()))
     if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
         out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
     return out
@@ -332,7 +339,11 @@ def stage_eval(out: Path, args) -> dict:
 LATENCY_VARIANTS = {"diffusion": {"inference_mode": "diffusion", "selection": "argmin"},
                     "adv (paper)": {"inference_mode": "adv", "selection": "argmin"},
                     "adv draft_mean": {"inference_mode": "adv", "selection": "draft_mean"},
-                    "adv coherent (a later chunk)": {"inference_mode": "adv", "selection": "coherent"}}
+                    "adv coherent (a later chunk)": {"inference_mode": "adv", "selection": "coherent"},
+                    **{f"adv (paper) M={m}": {"inference_mode": "adv", "selection": "argmin", "num_drafts": m}
+                       for m in FEWER_DRAFTS},
+                    **{f"adv coherent M={m} (a later chunk)": {"inference_mode": "adv", "selection": "coherent",
+                                                               "num_drafts": m} for m in FEWER_DRAFTS}}
 
 
 def stage_latency(out: Path, args) -> dict:
@@ -354,7 +365,7 @@ def stage_latency(out: Path, args) -> dict:
     tail = torch.zeros(1, cfg.chunk_size - cfg.n_action_steps, cfg.action_feature.shape[0])
     info = common.machine_info("cpu")
     rows = vs.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts,
-                            sample_kwargs={"adv coherent (a later chunk)": {"coherence_tail": tail}})
+                            sample_kwargs={k: {"coherence_tail": tail} for k in LATENCY_VARIANTS if "later" in k})
     base = rows["diffusion"]["median_ms"]
     for r in rows.values():
         r["median_vs_diffusion"] = r["median_ms"] / base

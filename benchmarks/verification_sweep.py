@@ -704,7 +704,8 @@ def time_variants(policy, pre, batches: list[dict], variants: dict[str, dict], r
                   sample_kwargs: dict[str, dict] | None = None) -> dict:
     """Per-chunk latency of each variant (policy config overrides) on the same frames (batch 1): every frame runs
     every variant once per round, in a rotated order (interleaved), with the same generator seed per frame.
-    sample_kwargs: per variant name, extra keyword arguments of `sample_actions` (e.g. a `coherence_tail`)."""
+    sample_kwargs: per variant name, extra keyword arguments of `sample_actions` (e.g. a `coherence_tail`).
+    A variant's `num_drafts` override is its M (else `num_drafts`)."""
     model = policy.model
     defaults = {k: getattr(model.config, k) for o in variants.values() for k in o}  # unset keys keep these
     times: dict[str, list[float]] = {k: [] for k in variants}
@@ -720,7 +721,8 @@ def time_variants(policy, pre, batches: list[dict], variants: dict[str, dict], r
                     setattr(model.config, k, v)
                 gen = torch.Generator().manual_seed(1000 * r + i)
                 t0 = time.perf_counter()
-                res = model.sample_actions(images, ids, mask, num_drafts=num_drafts, generator=gen,
+                res = model.sample_actions(images, ids, mask, generator=gen,
+                                           num_drafts=variants[name].get("num_drafts", num_drafts),
                                            **(sample_kwargs or {}).get(name, {}))
                 times[name].append(1000 * (time.perf_counter() - t0))
                 drafts[name].append(int(res.num_drafted[0]) if res.num_drafted is not None else 1)
