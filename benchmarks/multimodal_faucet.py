@@ -435,7 +435,8 @@ def budget_summary(runs: dict[str, dict]) -> dict:
                     "mode_switches_per_episode": float(np.mean([e["mode_switches"] for e in eps])),
                     "mode_switches_solved": float(np.mean([e["mode_switches"] for e in eps if e["success"]] or [np.nan])),
                     "mode_switches_failed": float(np.mean([e["mode_switches"] for e in eps if not e["success"]] or [np.nan])),
-                    "steps_per_episode": float(np.mean([e["steps"] for e in eps]))}
+                    "steps_per_episode": float(np.mean([e["steps"] for e in eps])),
+                    "chunks_per_episode": float(np.mean([e["chunks"] for e in eps]))}
     for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
         for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
             seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
@@ -472,6 +473,7 @@ def stage_report(out: Path, args) -> dict:
               "eval_seconds": {b: {f: r["seconds"] for f, r in rs.items()} for b, rs in runs.items()}}
     if (out / "latency.json").exists():
         result["latency"] = json.loads((out / "latency.json").read_text())
+        result["episode_latency"] = episode_latency(result)
     stem = common.RESULTS_DIR / "multimodal_faucet"
     common.write_outputs(stem, result, render_markdown(result))
     plot(result, stem.with_suffix(".png"))
@@ -542,8 +544,33 @@ def latency_line(r: dict) -> str:
     if not lat:
         return ""
     parts = [f"{k} {v['median_ms']:.0f} ms ({v['median_vs_diffusion']:.2f}x)" for k, v in lat["variants"].items()]
-    return (f"Latency per chunk at {lat['budget']} steps (median, batch 1, {lat['frames']} held-out frames x "
+    line = (f"Latency per chunk at {lat['budget']} steps (median, batch 1, {lat['frames']} held-out frames x "
             f"{lat['rounds']} interleaved rounds; {common.machine_line(lat['machine'])}): " + ", ".join(parts) + ".")
+    episode = episode_latency(r)
+    if episode:
+        line += (" Per executed chunk over an episode (`coherent` verifies only the first chunk; the eval runs' own "
+                 "chunks per episode): " + ", ".join(f"`{f}` {v['ms']:.0f} ms ({v['vs_diffusion']:.2f}x, "
+                                                     f"{v['chunks_per_episode']:.1f} chunks per episode)"
+                                                     for f, v in episode.items()) + ".")
+    return line
+
+
+def episode_latency(r: dict) -> dict:
+    """For each `coherent` rule run at the latency budget: the mean latency of an executed chunk over its episodes,
+    (first-chunk median + (k - 1) * later-chunk median) / k with k its mean chunks per episode."""
+    lat = r.get("latency")
+    b = (r.get("budgets") or {}).get(lat["budget"]) if lat else None
+    if not b:
+        return {}
+    v, base, out = lat["variants"], lat["variants"]["diffusion"]["median_ms"], {}
+    for f, m in (("coherent", ""), *((f"coherent_m{m}", f" M={m}") for m in FEWER_DRAFTS)):
+        first, later = v.get(f"adv (paper){m}"), v.get(f"adv coherent{m} (a later chunk)")
+        if f not in b["modes"] or not first or not later:
+            continue
+        k = b["modes"][f]["chunks_per_episode"]
+        ms = (first["median_ms"] + (k - 1) * later["median_ms"]) / k
+        out[f] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k}
+    return out
 
 
 def readme_summary(r: dict) -> str:
