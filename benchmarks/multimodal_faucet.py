@@ -67,6 +67,11 @@ FOLLOW = {"first": "the first draft (`diffusion`)", "paper": "the paper's perple
 FEWER_DRAFTS = (4, 2)  # `coherent` with M = m: the first m of the same drafts (drafts are independent rows)
 FOLLOW.update({f"coherent_m{m}": f"`coherent` with M = {m} drafts (the first {m} of the same drafts; the first "
                                  f"chunk by perplexity among those {m})" for m in FEWER_DRAFTS})
+FOLLOW["coherent_a1"] = ("`coherent` with adaptive M (`adaptive_drafts=1`, `coherence_threshold` calibrated on other "
+                         "seeds): after the first chunk one draft, all M only where it strays from the plan")
+ADAPTIVE_FIRST = 1  # coherent_a1's m0
+CALIBRATION_SEED = 2000  # `eval --calibration` runs on seeds from here (disjoint from recording and evaluation)
+CALIBRATION_QUANTILE = 0.9  # the threshold: this quantile of the executed draft's distance to the plan
 
 
 # ---- the task ----------------------------------------------------------------------------------------------
@@ -231,10 +236,15 @@ def stage_head(out: Path, args) -> None:
 # ---- eval: closed loop, every rule's pick among the same drafts, errors to the nearest mode -----------------
 
 
-def eval_path(out: Path, budget: int, follow: str, start_seed: int = 1000) -> Path:
-    """One eval run's file; runs on later seeds (another --start-seed) sit beside it and the report pools them."""
-    name = follow if start_seed == 1000 else f"{follow}_from{start_seed}"
-    return out / "eval" / f"{budget:06d}" / f"{name}.json"
+def eval_path(out: Path, budget: int, follow: str, start_seed: int = 1000, calibration: bool = False) -> Path:
+    """One eval run's file; runs on later seeds (another --start-seed) sit beside it and the report pools them.
+    Calibration runs (`--calibration`) live apart, under calibration/, and are never pooled into the report."""
+    name = follow if start_seed == (CALIBRATION_SEED if calibration else 1000) else f"{follow}_from{start_seed}"
+    return out / ("calibration" if calibration else "eval") / f"{budget:06d}" / f"{name}.json"
+
+
+def threshold_path(out: Path, budget: int) -> Path:
+    return out / "calibration" / f"{budget:06d}" / "threshold.json"
 
 
 def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
@@ -272,7 +282,8 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
     while step < args.max_steps and not success:
         batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, INSTRUCTION))
         prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
-        drafts = model.draft(prefix, M, noise=torch.randn(1, M, H, A, generator=gen))  # (1, M, H, A)
+        noise = torch.randn(1, M, H, A, generator=gen)
+        drafts = model.draft(prefix, M, noise=noise)  # (1, M, H, A)
         raw = post(drafts[0]).numpy()  # (M, H, A) raw action units
         labels = label_chunks(menv, raw_obs, H)  # {mode: (H, A)}
         per_mode = np.stack([((raw - labels[m][None]) ** 2).mean((1, 2)) for m in MODES])  # (2, M)
@@ -280,7 +291,18 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
         mean = raw.mean(0)  # (H, A)
         mean_per_mode = np.array([((mean - labels[m]) ** 2).mean() for m in MODES])
         chosen = picks(model, prefix, drafts, err, tail)
-        row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()),
+        extra = {"draft_modes": [MODES[i] for i in near]}
+        if tail is not None:  # every draft's distance to the plan (what `calibrate` reads)
+            from lerobot_policy_advla.verifier import coherence_distances
+
+            extra["tail_d"] = coherence_distances(drafts, tail[None])[0].tolist()
+        if cfg.coherence_threshold:  # the policy's own adaptive-M coherent path on the same noises
+            if tail is None:
+                chosen["coherent_a1"], extra["drafted coherent_a1"] = chosen["coherent"], M
+            else:
+                a = model._sample_coherent_adaptive(prefix, M, tail[None], noise=noise)
+                chosen["coherent_a1"], extra["drafted coherent_a1"] = int(a.chosen[0]), int(a.num_drafted[0])
+        row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()), **extra,
                "open_share": float((near == 0).mean()), "mode_gap": float(((labels["open"] - labels["close"]) ** 2).mean()),
                **{r: float(err[i]) for r, i in chosen.items()}, **{f"mode {r}": MODES[near[i]] for r, i in chosen.items()}}
         row["mode mean"] = MODES[int(mean_per_mode.argmin())]
@@ -306,13 +328,18 @@ def stage_eval(out: Path, args) -> dict:
     ckpt = head_dir(out, budget) if args.follow == "head" else vs.checkpoint_dir(out, budget)
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint at {ckpt}: run the train stage (or pass --budget of a saved step)")
-    path = eval_path(out, budget, args.follow, args.start_seed)
-    seeds = range(args.start_seed, args.start_seed + args.episodes)
+    start = CALIBRATION_SEED if args.calibration else args.start_seed
+    path = eval_path(out, budget, args.follow, start, args.calibration)
+    seeds = range(start, start + (args.calibration_episodes if args.calibration else args.episodes))
     if set(seeds) & set(range(EPISODES * 3)):
         raise ValueError(f"evaluation seeds {seeds} overlap the recorded seeds (< {EPISODES * 3})")
     info = common.machine_info("cpu")
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    threshold = None
+    if args.follow == "coherent_a1" or threshold_path(out, budget).exists():
+        threshold = load_threshold(out, budget)["threshold"]  # every run then logs coherent_a1's picks too
+        policy.config.adaptive_drafts, policy.config.coherence_threshold = ADAPTIVE_FIRST, threshold
     menv = make_env()
     rows, episodes, t0 = [], [], time.perf_counter()
     for seed in tqdm(seeds, desc=f"eval {budget} {args.follow}"):
@@ -327,6 +354,7 @@ def stage_eval(out: Path, args) -> dict:
         rules[rule] = {"mse": float(a[rule].mean()), "minus_random": float(d.mean()),
                        "ci95_episodes": vs.cluster_ci(d, a["episode"])}
     summary = {"budget": budget, "follow": args.follow, "follow_text": FOLLOW[args.follow], "checkpoint": str(ckpt),
+               "coherence_threshold": threshold,
                "episodes": episodes, "successes": sum(e["success"] for e in episodes), "chunks": len(rows),
                "seconds": time.perf_counter() - t0, "rules": rules, "rows": rows,
                "command": " ".join(["python", *sys.argv]), "machine": common.finish_machine_info(info)}
@@ -334,6 +362,46 @@ def stage_eval(out: Path, args) -> dict:
     print(json.dumps({k: summary[k] for k in ("budget", "follow", "successes", "chunks", "seconds")}), flush=True)
     return summary
 
+
+
+def load_threshold(out: Path, budget: int) -> dict:
+    path = threshold_path(out, budget)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no coherence threshold at {path}: run `eval --follow coherent --calibration --budget {budget}` and "
+            f"then `calibrate --budget {budget}` (seeds from {CALIBRATION_SEED}, never evaluated)")
+    return json.loads(path.read_text())
+
+
+def stage_calibrate(out: Path, args) -> dict:
+    """The threshold of `coherent_a1` from a fixed-M `coherent` run on calibration seeds, label-free: the
+    `CALIBRATION_QUANTILE` of the executed draft's distance to the plan (what the policy logs as
+    `coherence_distance`). Beside it, per quantile, what adaptive M with one first draft would have done on those
+    chunks (open loop): how often the first draft is accepted, the drafts per chunk, and, from the experts'
+    labels (which a user does not have), how often an accepted first draft is on the other mode than the plan."""
+    budget = args.budget or args.steps
+    run = json.loads(eval_path(out, budget, "coherent", CALIBRATION_SEED, calibration=True).read_text())
+    M = len(run["rows"][0]["draft_modes"])
+    later = [(prev, x) for prev, x in itertools.pairwise(run["rows"]) if "tail_d" in x and prev["episode"] == x["episode"]]
+    executed = np.array([min(x["tail_d"]) for _, x in later])
+    first = np.array([x["tail_d"][0] for _, x in later])
+    plan_mode = [prev["mode coherent"] for prev, _ in later]  # the mode of the chunk whose tail is the plan
+    table = []
+    for q in (0.5, 0.75, 0.9, 0.95, 0.99):
+        thr = float(np.quantile(executed, q))
+        acc = first <= thr
+        wrong = [x["draft_modes"][0] != m for (_, x), m, a in zip(later, plan_mode, acc, strict=True) if a]
+        table.append({"quantile": q, "threshold": thr, "first_accepted": float(acc.mean()),
+                      "drafts_per_later_chunk": float(acc.mean() * ADAPTIVE_FIRST + (1 - acc.mean()) * M),
+                      "accepted_on_other_mode": float(np.mean(wrong)) if wrong else float("nan")})
+    chosen = next(t for t in table if t["quantile"] == CALIBRATION_QUANTILE)
+    result = {"budget": budget, "threshold": chosen["threshold"], "quantile": CALIBRATION_QUANTILE,
+              "later_chunks": len(later), "episodes": len(run["episodes"]), "num_drafts": M, "table": table,
+              "seeds": [min(e["seed"] for e in run["episodes"]), max(e["seed"] for e in run["episodes"])],
+              "run_commit": run["machine"]["git_commit"]}
+    common.write_json(threshold_path(out, budget), result)
+    print(json.dumps({k: result[k] for k in ("budget", "threshold", "later_chunks")} | {"table": table}), flush=True)
+    return result
 
 
 LATENCY_VARIANTS = {"diffusion": {"inference_mode": "diffusion", "selection": "argmin"},
@@ -650,7 +718,7 @@ def parse_args(argv=None):
     import verify_extensions as ve
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=["record", "train", "head", "eval", "latency", "report", "all"])
+    p.add_argument("stage", choices=["record", "train", "head", "eval", "calibrate", "latency", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/multimodal_faucet"))
     p.add_argument("--steps", type=int, default=STEPS, help="training steps (the last checkpoint)")
     p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
@@ -658,6 +726,9 @@ def parse_args(argv=None):
     p.add_argument("--follow", choices=list(FOLLOW), default="first", help="eval: the executed rule")
     p.add_argument("--episodes", type=int, default=60, help="eval: seeds from --start-seed")
     p.add_argument("--start-seed", type=int, default=1000)
+    p.add_argument("--calibration", action="store_true",
+                   help=f"eval: on calibration seeds (from {CALIBRATION_SEED}), written apart for `calibrate`")
+    p.add_argument("--calibration-episodes", type=int, default=40)
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
@@ -682,7 +753,15 @@ def main(argv=None) -> int:
         stage_head(args.out, args)
     if args.stage == "eval":
         stage_eval(args.out, args)
+    if args.stage == "calibrate":
+        stage_calibrate(args.out, args)
     if args.stage == "all":
+        budget = args.budget or args.steps
+        if not threshold_path(args.out, budget).exists():  # coherent_a1's threshold, from other seeds
+            args.follow, args.calibration = "coherent", True
+            stage_eval(args.out, args)
+            stage_calibrate(args.out, args)
+            args.calibration = False
         for follow in FOLLOW:
             args.follow = follow
             if not eval_path(args.out, args.budget or args.steps, follow, args.start_seed).exists():

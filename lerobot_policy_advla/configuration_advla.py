@@ -124,9 +124,15 @@ class ADVLAConfig(PreTrainedConfig):
         adaptive_drafts: Adaptive M (0 = off: always `num_drafts`). Draft this many first; a sample whose
             drafts agree (mean pairwise squared distance, normalized units, <= `draft_agreement`) executes its
             first draft without drafting more or verifying; the others draft up to `num_drafts` (the same
-            noises fixed M would use) and are verified as usual.
+            noises fixed M would use) and are verified as usual. With selection='coherent' it applies to the
+            chunks after the first (which is drafted M times and verified), m0 may be 1, and agreement is with
+            the plan: the nearest of the m0 drafts runs if its coherence distance to the previous chunk's tail
+            is <= `coherence_threshold`, else the other M - m0 are drafted and the nearest of all M runs.
         draft_agreement: The agreement threshold of `adaptive_drafts` (see benchmarks/verification_sweep.py
             for how it was calibrated).
+        coherence_threshold: The threshold of `adaptive_drafts` with selection='coherent' (a mean squared
+            distance, normalized units; the policy's diagnostics log the executed draft's as
+            `coherence_distance`: a high quantile of those is a label-free choice, see docs/verification.md).
         ar_invalid_fallback: What ``ar`` mode executes when the decoded text is invalid: ``diffusion``
             (one flow-matching draft, counted in the diagnostics) or ``error`` (raise).
 
@@ -237,6 +243,7 @@ class ADVLAConfig(PreTrainedConfig):
     verify_score: VerifyScore = "mean"
     adaptive_drafts: int = 0
     draft_agreement: float = 1e-3
+    coherence_threshold: float = 0.0
     ar_invalid_fallback: ArFallback = "diffusion"
 
     # Training
@@ -309,11 +316,13 @@ class ADVLAConfig(PreTrainedConfig):
         _check_positive("expert_lr_scale", self.expert_lr_scale)
         _check_positive("adaptive_drafts", self.adaptive_drafts, allow_zero=True)
         _check_positive("draft_agreement", self.draft_agreement, allow_zero=True)
-        if self.adaptive_drafts and not 2 <= self.adaptive_drafts < self.num_drafts:
+        _check_positive("coherence_threshold", self.coherence_threshold, allow_zero=True)
+        low = 1 if self.selection == "coherent" else 2  # coherent: one draft can agree with the plan
+        if self.adaptive_drafts and not low <= self.adaptive_drafts < self.num_drafts:
+            why = ("with selection='coherent'" if low == 1 else "agreement needs two drafts;")
             raise ValueError(
-                f"`adaptive_drafts` must be 0 (off) or in [2, num_drafts) (agreement needs two drafts; at "
-                f"num_drafts it would never save one). Got adaptive_drafts={self.adaptive_drafts}, "
-                f"num_drafts={self.num_drafts}."
+                f"`adaptive_drafts` must be 0 (off) or in [{low}, num_drafts) ({why} at num_drafts it would never "
+                f"save one). Got adaptive_drafts={self.adaptive_drafts}, num_drafts={self.num_drafts}."
             )
         if self.adaptive_drafts and self.drafter != "flow":
             raise ValueError(
@@ -339,6 +348,12 @@ class ADVLAConfig(PreTrainedConfig):
             )
         if self.selection == "coherent":
             self._validate_coherent()
+        elif self.coherence_threshold:
+            raise ValueError(
+                f"`coherence_threshold`={self.coherence_threshold} applies to selection='coherent' with "
+                f"adaptive_drafts only; got selection={self.selection!r}. Set --policy.coherence_threshold=0 or "
+                "--policy.selection=coherent."
+            )
         if self.image_size is not None:
             _check_positive("image_size", self.image_size)
         if not self.vlm_model_name:
@@ -359,12 +374,18 @@ class ADVLAConfig(PreTrainedConfig):
                 f"for both; action_frame={self.action_frame!r} makes each chunk relative to its own start state. "
                 "Use --policy.action_frame=absolute or pick another --policy.selection."
             )
-        for name, bad in (("adaptive_drafts", self.adaptive_drafts), ("verify_rounds", self.verify_rounds)):
-            if bad:
-                raise ValueError(
-                    f"selection='coherent' does not combine with `{name}`={bad} (coherent chunks are chosen "
-                    f"without a verify pass). Set --policy.{name}=0 or pick another --policy.selection."
-                )
+        if self.verify_rounds:
+            raise ValueError(
+                f"selection='coherent' does not combine with `verify_rounds`={self.verify_rounds} (coherent chunks "
+                "are chosen without a verify pass). Set --policy.verify_rounds=0 or pick another --policy.selection."
+            )
+        if self.adaptive_drafts and not self.coherence_threshold:
+            raise ValueError(
+                f"selection='coherent' with adaptive_drafts={self.adaptive_drafts} needs `coherence_threshold` > 0 "
+                "(the distance to the plan under which the first drafts are enough; at 0 they never are). Set "
+                "--policy.coherence_threshold (e.g. a high quantile of the `coherence_distance` diagnostics of a "
+                "fixed-M coherent run) or --policy.adaptive_drafts=0."
+            )
 
     def _validate_masked_drafter(self) -> None:
         _check_choice("drafter", self.drafter, Drafter)

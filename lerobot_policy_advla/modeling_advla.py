@@ -106,6 +106,7 @@ class ADVLAOutput:
     head_scores: Tensor | None = None  # (B, M) the learned head's score of each draft (minus its predicted log error)
     verify_passes: int = 0  # verification passes run (1 + verify_rounds in adv mode, 0 without a verify pass)
     confidence: Tensor | None = None  # (B, M) each draft's own drafter confidence (masked: nats/token; flow: NaN)
+    coherence: Tensor | None = None  # (B,) selection='coherent' after the first chunk: the executed draft's distance
 
 
 class ADVLAModel(nn.Module):
@@ -627,7 +628,11 @@ class ADVLAModel(nn.Module):
                 "drafts would ignore the previous chunk). Use --policy.verify_rounds=0 with --inference.type=rtc."
             )
         if mode == "adv" and c.adaptive_drafts and c.adaptive_drafts < M:
-            return self._sample_adaptive(prefix, M, noise=noise, generator=generator, **rtc_kwargs)
+            if c.selection != "coherent":
+                return self._sample_adaptive(prefix, M, noise=noise, generator=generator, **rtc_kwargs)
+            if coherence_tail is not None:  # an episode's first chunk is drafted M times and verified below
+                return self._sample_coherent_adaptive(prefix, M, coherence_tail, noise=noise, generator=generator,
+                                                      **rtc_kwargs)
         # 2. draft M chunks in one batch
         drafts, confidence = self.draft_with_confidence(c.drafter, prefix, M, noise=noise, generator=generator,
                                                         **rtc_kwargs)  # (B, M, H, A), (B, M)
@@ -687,9 +692,11 @@ class ADVLAModel(nn.Module):
         if self.config.selection == "draft_mean":  # no verification: the mean of the M drafts (a baseline)
             return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=torch.full((B,), M, device=drafts.device))
         if self.config.selection == "coherent" and coherence_tail is not None:  # continue the last chunk, no verify
-            index = coherence_distances(drafts, coherence_tail.to(drafts.device)).argmin(1)  # (B,)
+            dist = coherence_distances(drafts, coherence_tail.to(drafts.device))  # (B, M)
+            index = dist.argmin(1)  # (B,)
             return ADVLAOutput(actions=drafts[torch.arange(B, device=drafts.device), index], drafts=drafts,
-                               chosen=index, num_drafted=torch.full((B,), M, device=drafts.device), verify_passes=0)
+                               chosen=index, num_drafted=torch.full((B,), M, device=drafts.device), verify_passes=0,
+                               coherence=dist.gather(1, index[:, None])[:, 0])
         scores, head = self.score_drafts(prefix, drafts)  # (B, M)
         passes = int(self.config.verify_lm)
         if self.config.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
@@ -721,11 +728,8 @@ class ADVLAModel(nn.Module):
         rest only if one of its samples disagrees; samples that agreed keep their first draft either way.
         """
         c = self.config
-        B, m0 = prefix.pad_mask.shape[0], c.adaptive_drafts
-        if noise is None:
-            shape = (B * M, self.horizon, self.action_dim)
-            noise = fm.sample_noise(shape, device=prefix.pad_mask.device, generator=generator)
-        noise = noise.reshape(B, M, self.horizon, self.action_dim)
+        m0 = c.adaptive_drafts
+        noise = self.fixed_m_noise(prefix, M, noise, generator)  # (B, M, H, A)
         first = self.draft(prefix, m0, noise=noise[:, :m0], **rtc_kwargs)  # (B, m0, H, A)
         agree = draft_spread(first) <= c.draft_agreement  # (B,)
         if bool(agree.all()):
@@ -738,6 +742,36 @@ class ADVLAModel(nn.Module):
         out.num_drafted = torch.where(agree, torch.full_like(out.num_drafted, m0), out.num_drafted)
         out.agreed = agree
         return out
+
+    def fixed_m_noise(self, prefix: Prefix, M: int, noise: Tensor | None, generator=None) -> Tensor:
+        """The (B, M, H, A) noises fixed M drafts from: `noise` reshaped, or one draw from `generator`."""
+        B = prefix.pad_mask.shape[0]
+        if noise is None:
+            shape = (B * M, self.horizon, self.action_dim)
+            noise = fm.sample_noise(shape, device=prefix.pad_mask.device, generator=generator)
+        return noise.reshape(B, M, self.horizon, self.action_dim)
+
+    def _sample_coherent_adaptive(self, prefix: Prefix, M: int, tail: Tensor, *, noise=None, generator=None,
+                                  **rtc_kwargs) -> ADVLAOutput:
+        """Adaptive M for selection='coherent' after an episode's first chunk: draft `adaptive_drafts` (m0) first;
+        a sample whose nearest draft is within `coherence_threshold` of the plan (tail (B, T, A), normalized)
+        runs it; the others draft the other M - m0 from the noises fixed M would use and run the nearest of all
+        M, so their chunk equals fixed-M coherent's exactly. No verify pass either way."""
+        c = self.config
+        B, m0 = prefix.pad_mask.shape[0], c.adaptive_drafts
+        rows = torch.arange(B, device=prefix.pad_mask.device)
+        noise = self.fixed_m_noise(prefix, M, noise, generator)  # (B, M, H, A)
+        drafts = self.draft(prefix, m0, noise=noise[:, :m0], **rtc_kwargs)  # (B, m0, H, A)
+        dist = coherence_distances(drafts, tail.to(drafts.device))  # (B, m0)
+        agree = dist.min(1).values <= c.coherence_threshold  # (B,)
+        if not bool(agree.all()):
+            rest = self.draft(prefix, M - m0, noise=noise[:, m0:], **rtc_kwargs)  # (B, M - m0, H, A)
+            drafts = torch.cat([drafts, rest], dim=1)  # (B, M, H, A)
+            dist = torch.cat([dist, coherence_distances(rest, tail.to(rest.device))], dim=1)  # (B, M)
+        index = torch.where(agree, dist[:, :m0].argmin(1), dist.argmin(1))  # (B,)
+        num = torch.where(agree, torch.full_like(index, m0), torch.full_like(index, drafts.shape[1]))  # (B,)
+        return ADVLAOutput(actions=drafts[rows, index], drafts=drafts, chosen=index, num_drafted=num, agreed=agree,
+                           verify_passes=0, coherence=dist.gather(1, index[:, None])[:, 0])
 
     # ---- AR decoding (the "Model-FAST" baseline) -----------------------------------------------------------
 
@@ -1121,6 +1155,8 @@ class ADVLAPolicy(PreTrainedPolicy):
             )
         elif out.chosen is not None:  # chosen without a verify pass (selection='coherent' after the first chunk)
             d.update(chosen=out.chosen.tolist(), selected_by="coherence")
+        if out.coherence is not None:  # the executed draft's distance to the plan (calibrates coherence_threshold)
+            d["coherence_distance"] = out.coherence.tolist()
         if out.valid is not None:
             d.update(ar_valid=out.valid.tolist(), ar_texts=out.texts)
         if out.num_drafted is not None:

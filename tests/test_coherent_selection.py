@@ -102,3 +102,49 @@ def test_coherent_policy_verifies_the_first_chunk_then_continues_the_tail_until_
 def test_coherent_selection_refuses_settings_it_cannot_honour(fields, match):
     with pytest.raises(ValueError, match=match):
         tiny_config(selection="coherent", **fields)
+
+
+def test_coherence_threshold_is_refused_where_it_would_do_nothing():
+    tiny_config(selection="coherent", adaptive_drafts=1, coherence_threshold=0.1)  # m0 = 1 is valid here
+    with pytest.raises(ValueError, match="coherence_threshold"):
+        tiny_config(selection="argmin", coherence_threshold=0.1)
+    with pytest.raises(ValueError, match=r"in \[2, num_drafts\)"):
+        tiny_config(selection="argmin", adaptive_drafts=1)
+
+
+@torch.no_grad()
+def test_adaptive_coherent_runs_a_first_draft_near_the_plan_and_drafts_fixed_m_elsewhere():
+    """Adaptive M after the first chunk (m0 = 1): sample 0's first draft is within the threshold of its tail, so
+    it runs (1 draft) although draft 5 is nearer (a rule that always drafts M picks 5); sample 1's first draft is
+    not, so the other drafts are drafted from fixed M's own noises and the nearest of all M runs: exactly fixed-M
+    coherent's chunk (fresh noise for the rest, or a reversed threshold test, fails)."""
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    torch.manual_seed(0)
+    cfg = tiny_config(selection="coherent", num_drafts=6, n_action_steps=4)
+    policy = ADVLAPolicy(cfg).eval()
+    randomize_expert(policy.model.expert, std=0.3, seed=1)
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(2, cfg.chunk_size, seed=3))
+    m, n, H, M = policy.model, cfg.n_action_steps, cfg.chunk_size, cfg.num_drafts
+    noise = torch.randn(2, M, H, ACTION_DIM, generator=torch.Generator().manual_seed(2))
+    images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+    _, drafts = _drafts(policy, batch, noise)  # (2, M, H, A): what fixed M drafts
+    T = H - n
+    tail = torch.stack([drafts[0, 5, :T] + 0.3 * (drafts[0, 0, :T] - drafts[0, 5, :T]), drafts[1, 4, :T]])
+    d = coherence_distances(drafts, tail)  # (2, M)
+    threshold = float(d[0, 0]) * 1.01
+    assert int(d[0].argmin()) == 5 and float(d[1, 0]) > threshold  # the premise: sample 0 agrees, sample 1 does not
+
+    fixed = m.sample_actions(images, ids, mask, noise=noise, coherence_tail=tail)
+    m.config.adaptive_drafts, m.config.coherence_threshold = 1, threshold
+    try:
+        out = m.sample_actions(images, ids, mask, noise=noise, coherence_tail=tail)
+    finally:
+        m.config.adaptive_drafts, m.config.coherence_threshold = 0, 0.0
+    assert out.agreed.tolist() == [True, False] and out.num_drafted.tolist() == [1, M]
+    assert out.chosen.tolist() == [0, int(fixed.chosen[1])] and int(fixed.chosen[0]) == 5
+    assert out.verify_passes == 0 and out.scores is None
+    torch.testing.assert_close(out.actions[0], drafts[0, 0])
+    torch.testing.assert_close(out.actions[1], fixed.actions[1])
+    torch.testing.assert_close(out.coherence, d[[0, 1], out.chosen])

@@ -3,6 +3,7 @@ two does not), its success rule against MetaWorld's own, the labels of both mode
 
 from __future__ import annotations
 
+import argparse
 import sys
 import warnings
 from pathlib import Path
@@ -150,11 +151,43 @@ def test_one_closed_loop_episode_scores_every_rule_on_the_same_drafts(menv):
     policy = ADVLAPolicy(cfg).eval()
     randomize_expert(policy.model.expert, std=0.3)
     pre, post = make_advla_pre_post_processors(cfg, dataset_stats=None)
-    args = argparse.Namespace(num_drafts=4, image_size=128, max_steps=12, follow="coherent")
+    policy.config.adaptive_drafts, policy.config.coherence_threshold = 1, 0.05  # as stage_eval sets them
+    args = argparse.Namespace(num_drafts=4, image_size=128, max_steps=12, follow="coherent_a1")
     rows, ep = mf.rollout(policy, pre, post, menv, 1000, args)
     assert len(rows) == 3 and ep["steps"] == 12 and not ep["success"]  # 3 chunks of 4 steps
+    assert "tail_d" not in rows[0] and rows[0]["drafted coherent_a1"] == 4  # the first chunk: M drafts, verified
+    assert all(len(r["tail_d"]) == 4 and r["drafted coherent_a1"] in (1, 4) for r in rows[1:])
     for r in rows:
         assert {*mf.FOLLOW} - {"head"} <= set(r) and r["oracle"] <= min(r["first"], r["paper"], r["coherent"])
         assert r["oracle"] <= r["random"] and 0 <= r["open_share"] <= 1
     executed = [r[f"mode {args.follow}"] for r in rows]
     assert ep["mode_switches"] == sum(a != b for a, b in zip(executed, executed[1:], strict=False))
+
+
+def test_calibrate_thresholds_the_executed_drafts_distance_and_checks_the_plans_mode(tmp_path):
+    """The threshold is a quantile of the *executed* (nearest) draft's distance to the plan, label-free; the
+    open-loop check counts an accepted first draft on the other mode than the chunk whose tail is the plan (the
+    previous row's). Thresholding the first draft's own distance, or reading the plan's mode from the same row,
+    gives other numbers (the asserts below)."""
+    import json
+
+    def row(ep, tail_d, modes, plan):
+        return {"episode": ep, "draft_modes": modes, "mode coherent": plan, **({"tail_d": tail_d} if tail_d else {})}
+
+    rows = []
+    for ep in range(2):  # per episode: a first chunk (no tail), then two later chunks
+        rows += [row(ep, None, ["open", "close"], "open"),
+                 row(ep, [0.1, 0.2], ["close", "open"], "close"),  # the nearest (draft 0) is on the other mode
+                 row(ep, [0.9, 0.3], ["open", "open"], "open")]
+    run = {"rows": rows, "episodes": [{"seed": 2000}, {"seed": 2001}], "machine": {"git_commit": "abc"}}
+    path = mf.eval_path(tmp_path, 2000, "coherent", mf.CALIBRATION_SEED, calibration=True)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(run))
+    r = mf.stage_calibrate(tmp_path, argparse.Namespace(budget=2000, steps=2000))
+    executed = [0.1, 0.3, 0.1, 0.3]  # min over each later chunk's drafts
+    assert r["later_chunks"] == 4 and r["threshold"] == pytest.approx(np.quantile(executed, mf.CALIBRATION_QUANTILE))
+    t = next(x for x in r["table"] if x["quantile"] == 0.5)  # threshold 0.2: the 0.1 first drafts are accepted
+    assert t["first_accepted"] == 0.5 and t["drafts_per_later_chunk"] == 0.5 * 1 + 0.5 * 2
+    assert t["accepted_on_other_mode"] == 1.0  # accepted drafts are "close", the plan (previous row) "open"
+    assert json.loads(mf.threshold_path(tmp_path, 2000).read_text())["threshold"] == r["threshold"]
+    assert mf.eval_path(tmp_path, 2000, "coherent", mf.CALIBRATION_SEED).name == "coherent_from2000.json"
