@@ -411,7 +411,13 @@ LATENCY_VARIANTS = {"diffusion": {"inference_mode": "diffusion", "selection": "a
                     **{f"adv (paper) M={m}": {"inference_mode": "adv", "selection": "argmin", "num_drafts": m}
                        for m in FEWER_DRAFTS},
                     **{f"adv coherent M={m} (a later chunk)": {"inference_mode": "adv", "selection": "coherent",
-                                                               "num_drafts": m} for m in FEWER_DRAFTS}}
+                                                               "num_drafts": m} for m in FEWER_DRAFTS},
+                    # adaptive M after the first chunk: the first draft accepted (threshold above any distance) or
+                    # not (below any): the two costs a later chunk of `coherent_a1` can have
+                    **{f"adv coherent_a1 {k} (a later chunk)": {"inference_mode": "adv", "selection": "coherent",
+                                                                "adaptive_drafts": ADAPTIVE_FIRST,
+                                                                "coherence_threshold": thr}
+                       for k, thr in (("accepted", 1e9), ("not accepted", 1e-12))}}
 
 
 def stage_latency(out: Path, args) -> dict:
@@ -505,6 +511,10 @@ def budget_summary(runs: dict[str, dict]) -> dict:
                     "mode_switches_failed": float(np.mean([e["mode_switches"] for e in eps if not e["success"]] or [np.nan])),
                     "steps_per_episode": float(np.mean([e["steps"] for e in eps])),
                     "chunks_per_episode": float(np.mean([e["chunks"] for e in eps]))}
+        if f == "coherent_a1":  # adaptive M: the drafts it made, and how often a later chunk's first draft ran
+            later = [x["drafted coherent_a1"] == ADAPTIVE_FIRST for x in runs[f]["rows"] if "tail_d" in x]
+            modes[f] |= {"drafts_per_chunk": float(np.mean([x["drafted coherent_a1"] for x in runs[f]["rows"]])),
+                         "later_first_accepted": float(np.mean(later)), "threshold": runs[f]["coherence_threshold"]}
     for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
         for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
             seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
@@ -638,6 +648,13 @@ def episode_latency(r: dict) -> dict:
         k = b["modes"][f]["chunks_per_episode"]
         ms = (first["median_ms"] + (k - 1) * later["median_ms"]) / k
         out[f] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k}
+    acc, rej = (v.get(f"adv coherent_a1 {k} (a later chunk)") for k in ("accepted", "not accepted"))
+    if "coherent_a1" in b["modes"] and acc and rej:  # a later chunk costs one or the other, at the run's own rate
+        m, k = b["modes"]["coherent_a1"], b["modes"]["coherent_a1"]["chunks_per_episode"]
+        later = m["later_first_accepted"] * acc["median_ms"] + (1 - m["later_first_accepted"]) * rej["median_ms"]
+        ms = (v["adv (paper)"]["median_ms"] + (k - 1) * later) / k
+        out["coherent_a1"] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k,
+                              "later_first_accepted": m["later_first_accepted"]}
     return out
 
 
