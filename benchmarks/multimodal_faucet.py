@@ -395,7 +395,14 @@ def stage_calibrate(out: Path, args) -> dict:
                       "drafts_per_later_chunk": float(acc.mean() * ADAPTIVE_FIRST + (1 - acc.mean()) * M),
                       "accepted_on_other_mode": float(np.mean(wrong)) if wrong else float("nan")})
     chosen = next(t for t in table if t["quantile"] == CALIBRATION_QUANTILE)
+    # the same label check for what fixed M runs (the nearest of M) and for the first draft unthresholded: a
+    # draft far from both labels gets an arbitrary "mode", so these are the rates to compare with
+    baselines = {"nearest_of_m": float(np.mean([x["draft_modes"][int(np.argmin(x["tail_d"]))] != m
+                                                for (_, x), m in zip(later, plan_mode, strict=True)])),
+                 "first_draft": float(np.mean([x["draft_modes"][0] != m for (_, x), m in zip(later, plan_mode,
+                                                                                                strict=True)]))}
     result = {"budget": budget, "threshold": chosen["threshold"], "quantile": CALIBRATION_QUANTILE,
+              "on_other_mode_baselines": baselines,
               "later_chunks": len(later), "episodes": len(run["episodes"]), "num_drafts": M, "table": table,
               "seeds": [min(e["seed"] for e in run["episodes"]), max(e["seed"] for e in run["episodes"])],
               "run_commit": run["machine"]["git_commit"]}
