@@ -527,6 +527,10 @@ def budget_summary(runs: dict[str, dict]) -> dict:
             seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
             diffs[f"{f} - {b}"] = sim_success.paired_difference(
                 [by_seed[f][s]["success"] for s in seeds], [by_seed[b][s]["success"] for s in seeds])
+    for f in (f for f in runs if f.startswith("coherent_") and "coherent" in runs):  # fewer drafts vs fixed M
+        seeds = sorted(set(by_seed[f]) & set(by_seed["coherent"]))
+        diffs[f"{f} - coherent"] = sim_success.paired_difference(
+            [by_seed[f][s]["success"] for s in seeds], [by_seed["coherent"][s]["success"] for s in seeds])
     rows = [{**x, "cluster": i * 10_000 + x["episode"]} for i, r in enumerate(runs.values()) for x in r["rows"]]
     a = {k: np.array([x[k] for x in rows]) for k in ("random", "cluster", "open_share")}
     ranking = {}
