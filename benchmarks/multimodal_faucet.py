@@ -21,7 +21,11 @@ Stages (each writes into --out; `all` runs them in order, skipping what exists):
   `draft_mean`, `consensus`, `oracle`), closed loop on evaluation seeds (1000.., never recorded): at every chunk
   boundary M drafts, every rule's pick among the same drafts, and both experts' next H actions from the policy's
   own state (`onpolicy_verifier.expert_chunk`), so each chunk's error is to its *nearest* mode; the executed
-  chunk's mode, mode switches per episode, success and which way the handle turned;
+  chunk's mode, mode switches per episode, success and which way the handle turned; `coherent_m4`/`_m2` run
+  `coherent` on the first 4/2 of the same drafts, `coherent_a1` the policy's adaptive-M coherent path;
+  `--calibration` runs on seeds from `CALIBRATION_SEED` into calibration/ (never pooled into the report);
+- `calibrate`: `coherent_a1`'s threshold from a `--calibration` run of `coherent` (label-free) and an open-loop
+  table of what other quantiles would have done;
 - `report`: benchmarks/results/multimodal_faucet.{json,md,png} and the README block.
 
     python benchmarks/multimodal_faucet.py all [--out outputs/multimodal_faucet]
