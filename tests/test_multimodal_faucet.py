@@ -97,7 +97,7 @@ def test_labels_of_both_modes_differ_and_leave_the_state_unchanged(menv):
 
 
 def _run_file(follow: str, seeds: list[int], success: list[bool]) -> dict:
-    eps = [{"seed": s, "success": ok, "turned": "open" if ok else None, "mode_switches": 0, "steps": 10}
+    eps = [{"seed": s, "success": ok, "turned": "open" if ok else None, "mode_switches": 0, "steps": 10, "chunks": 1}
            for s, ok in zip(seeds, success, strict=True)]
     rows = [{"episode": i, "step": 0, "random": 1.0, "open_share": 0.5, **{r: 1.0 for r in mf.FOLLOW}}
             for i in range(len(seeds))]
@@ -191,3 +191,18 @@ def test_calibrate_thresholds_the_executed_drafts_distance_and_checks_the_plans_
     assert t["accepted_on_other_mode"] == 1.0  # accepted drafts are "close", the plan (previous row) "open"
     assert json.loads(mf.threshold_path(tmp_path, 2000).read_text())["threshold"] == r["threshold"]
     assert mf.eval_path(tmp_path, 2000, "coherent", mf.CALIBRATION_SEED).name == "coherent_from2000.json"
+
+
+def test_episode_latency_counts_the_verified_first_chunk_once_per_episode():
+    """Per executed chunk over an episode of k = 4 chunks: the first chunk costs a verified `adv` chunk (50 ms),
+    the other 3 a later chunk (coherent: 30; adaptive: accepted 10 / not 40 at the run's 50% rate). Pricing
+    every chunk as a later one, or the first as a later one too (k instead of k - 1), gives other numbers."""
+    v = {"diffusion": 10.0, "adv (paper)": 50.0, "adv coherent (a later chunk)": 30.0,
+         "adv coherent_a1 accepted (a later chunk)": 10.0, "adv coherent_a1 not accepted (a later chunk)": 40.0}
+    r = {"latency": {"budget": 2000, "variants": {k: {"median_ms": ms} for k, ms in v.items()}},
+         "budgets": {2000: {"modes": {"coherent": {"chunks_per_episode": 4.0},
+                                      "coherent_a1": {"chunks_per_episode": 4.0, "later_first_accepted": 0.5}}}}}
+    e = mf.episode_latency(r)
+    assert e["coherent"]["ms"] == pytest.approx((50 + 3 * 30) / 4) and e["coherent"]["vs_diffusion"] == pytest.approx(3.5)
+    assert e["coherent_a1"]["ms"] == pytest.approx((50 + 3 * (0.5 * 10 + 0.5 * 40)) / 4)
+    assert "coherent_m4" not in e  # no latency row for it: left out, not priced as something else
