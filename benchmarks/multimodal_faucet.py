@@ -76,6 +76,9 @@ FOLLOW["coherent_a1"] = ("`coherent` with adaptive M (`adaptive_drafts=1`, `cohe
 ADAPTIVE_FIRST = 1  # coherent_a1's m0
 CALIBRATION_SEED = 2000  # `eval --calibration` runs on seeds from here (disjoint from recording and evaluation)
 CALIBRATION_QUANTILE = 0.9  # the threshold: this quantile of the executed draft's distance to the plan
+ADAPTIVE_RULES = {"coherent_a1": CALIBRATION_QUANTILE, "coherent_a1_q75": 0.75, "coherent_a1_q99": 0.99}
+for _name, _q in list(ADAPTIVE_RULES.items())[1:]:  # the same rule at other quantiles of the same calibration
+    FOLLOW[_name] = f"`coherent_a1` with the threshold at the {100 * _q:.0f}% quantile instead of 90%"
 
 
 # ---- the task ----------------------------------------------------------------------------------------------
@@ -300,12 +303,14 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
             from lerobot_policy_advla.verifier import coherence_distances
 
             extra["tail_d"] = coherence_distances(drafts, tail[None])[0].tolist()
-        if cfg.coherence_threshold:  # the policy's own adaptive-M coherent path on the same noises
+        for name, threshold in (getattr(args, "coherence_thresholds", None) or {}).items():
+            # the policy's own adaptive-M coherent path on the same noises, at each calibrated threshold
             if tail is None:
-                chosen["coherent_a1"], extra["drafted coherent_a1"] = chosen["coherent"], M
+                chosen[name], extra[f"drafted {name}"] = chosen["coherent"], M
             else:
+                cfg.coherence_threshold = threshold
                 a = model._sample_coherent_adaptive(prefix, M, tail[None], noise=noise)
-                chosen["coherent_a1"], extra["drafted coherent_a1"] = int(a.chosen[0]), int(a.num_drafted[0])
+                chosen[name], extra[f"drafted {name}"] = int(a.chosen[0]), int(a.num_drafted[0])
         row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()), **extra,
                "open_share": float((near == 0).mean()), "mode_gap": float(((labels["open"] - labels["close"]) ** 2).mean()),
                **{r: float(err[i]) for r, i in chosen.items()}, **{f"mode {r}": MODES[near[i]] for r, i in chosen.items()}}
@@ -340,10 +345,11 @@ def stage_eval(out: Path, args) -> dict:
     info = common.machine_info("cpu")
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
-    threshold = None
-    if args.follow == "coherent_a1" or threshold_path(out, budget).exists():
-        threshold = load_threshold(out, budget)["threshold"]  # every run then logs coherent_a1's picks too
-        policy.config.adaptive_drafts, policy.config.coherence_threshold = ADAPTIVE_FIRST, threshold
+    args.coherence_thresholds = {}
+    if args.follow in ADAPTIVE_RULES or threshold_path(out, budget).exists():  # every run then logs their picks
+        table = {t["quantile"]: t["threshold"] for t in load_threshold(out, budget)["table"]}
+        args.coherence_thresholds = {name: table[q] for name, q in ADAPTIVE_RULES.items()}
+        policy.config.adaptive_drafts = ADAPTIVE_FIRST
     menv = make_env()
     rows, episodes, t0 = [], [], time.perf_counter()
     for seed in tqdm(seeds, desc=f"eval {budget} {args.follow}"):
@@ -358,7 +364,7 @@ def stage_eval(out: Path, args) -> dict:
         rules[rule] = {"mse": float(a[rule].mean()), "minus_random": float(d.mean()),
                        "ci95_episodes": vs.cluster_ci(d, a["episode"])}
     summary = {"budget": budget, "follow": args.follow, "follow_text": FOLLOW[args.follow], "checkpoint": str(ckpt),
-               "coherence_threshold": threshold,
+               "coherence_thresholds": args.coherence_thresholds,
                "episodes": episodes, "successes": sum(e["success"] for e in episodes), "chunks": len(rows),
                "seconds": time.perf_counter() - t0, "rules": rules, "rows": rows,
                "command": " ".join(["python", *sys.argv]), "machine": common.finish_machine_info(info)}
@@ -522,10 +528,11 @@ def budget_summary(runs: dict[str, dict]) -> dict:
                     "mode_switches_failed": float(np.mean([e["mode_switches"] for e in eps if not e["success"]] or [np.nan])),
                     "steps_per_episode": float(np.mean([e["steps"] for e in eps])),
                     "chunks_per_episode": float(np.mean([e["chunks"] for e in eps]))}
-        if f == "coherent_a1":  # adaptive M: the drafts it made, and how often a later chunk's first draft ran
-            later = [x["drafted coherent_a1"] == ADAPTIVE_FIRST for x in runs[f]["rows"] if "tail_d" in x]
-            modes[f] |= {"drafts_per_chunk": float(np.mean([x["drafted coherent_a1"] for x in runs[f]["rows"]])),
-                         "later_first_accepted": float(np.mean(later)), "threshold": runs[f]["coherence_threshold"]}
+        if f in ADAPTIVE_RULES:  # adaptive M: the drafts it made, and how often a later chunk's first draft ran
+            later = [x[f"drafted {f}"] == ADAPTIVE_FIRST for x in runs[f]["rows"] if "tail_d" in x]
+            modes[f] |= {"drafts_per_chunk": float(np.mean([x[f"drafted {f}"] for x in runs[f]["rows"]])),
+                         "later_first_accepted": float(np.mean(later)),
+                         "threshold": runs[f].get("coherence_thresholds", {}).get(f, runs[f].get("coherence_threshold"))}
     for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
         for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
             seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
@@ -664,11 +671,11 @@ def episode_latency(r: dict) -> dict:
         ms = (first["median_ms"] + (k - 1) * later["median_ms"]) / k
         out[f] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k}
     acc, rej = (v.get(f"adv coherent_a1 {k} (a later chunk)") for k in ("accepted", "not accepted"))
-    if "coherent_a1" in b["modes"] and acc and rej:  # a later chunk costs one or the other, at the run's own rate
-        m, k = b["modes"]["coherent_a1"], b["modes"]["coherent_a1"]["chunks_per_episode"]
+    for f in (f for f in ADAPTIVE_RULES if f in b["modes"] and acc and rej):  # a later chunk costs one or the other
+        m, k = b["modes"][f], b["modes"][f]["chunks_per_episode"]  # at the run's own acceptance rate
         later = m["later_first_accepted"] * acc["median_ms"] + (1 - m["later_first_accepted"]) * rej["median_ms"]
         ms = (v["adv (paper)"]["median_ms"] + (k - 1) * later) / k
-        out["coherent_a1"] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k,
+        out[f] = {"ms": ms, "vs_diffusion": ms / base, "chunks_per_episode": k,
                               "later_first_accepted": m["later_first_accepted"]}
     return out
 

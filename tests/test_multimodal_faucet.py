@@ -151,8 +151,9 @@ def test_one_closed_loop_episode_scores_every_rule_on_the_same_drafts(menv):
     policy = ADVLAPolicy(cfg).eval()
     randomize_expert(policy.model.expert, std=0.3)
     pre, post = make_advla_pre_post_processors(cfg, dataset_stats=None)
-    policy.config.adaptive_drafts, policy.config.coherence_threshold = 1, 0.05  # as stage_eval sets them
-    args = argparse.Namespace(num_drafts=4, image_size=128, max_steps=12, follow="coherent_a1")
+    policy.config.adaptive_drafts = 1  # as stage_eval sets it, with one calibrated threshold per adaptive rule
+    args = argparse.Namespace(num_drafts=4, image_size=128, max_steps=12, follow="coherent_a1",
+                              coherence_thresholds={name: 0.05 for name in mf.ADAPTIVE_RULES})
     rows, ep = mf.rollout(policy, pre, post, menv, 1000, args)
     assert len(rows) == 3 and ep["steps"] == 12 and not ep["success"]  # 3 chunks of 4 steps
     assert "tail_d" not in rows[0] and rows[0]["drafted coherent_a1"] == 4  # the first chunk: M drafts, verified
