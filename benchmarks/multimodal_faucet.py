@@ -254,10 +254,11 @@ def threshold_path(out: Path, budget: int) -> Path:
     return out / "calibration" / f"{budget:06d}" / "threshold.json"
 
 
-def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
+def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail_d: torch.Tensor | None) -> dict[str, int]:
     """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error;
-    tail (T, A): the executed chunk's unexecuted steps, normalized (None at an episode's first chunk)."""
-    from lerobot_policy_advla.verifier import coherence_distances, consensus_scores, select_drafts
+    tail_d (M,): each draft's `coherence_distances` to the executed chunk's unexecuted steps (None at an
+    episode's first chunk)."""
+    from lerobot_policy_advla.verifier import consensus_scores, select_drafts
 
     scores = model.verify(prefix, drafts)  # (1, M): each draft's own score (drafts are independent rows)
     paper = int(select_drafts(scores, "argmin").index[0])  # the policy's `adv` rule
@@ -267,8 +268,8 @@ def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tens
     # episode's first chunk has no past, so the verifier picks it. With M = m: the same rule on the first m drafts
     for name, m in (("coherent", drafts.shape[1]), *((f"coherent_m{m}", m) for m in FEWER_DRAFTS)):
         if m <= drafts.shape[1]:
-            out[name] = (int(select_drafts(scores[:, :m], "argmin").index[0]) if tail is None
-                         else int(coherence_distances(drafts[:, :m], tail[None])[0].argmin()))
+            out[name] = (int(select_drafts(scores[:, :m], "argmin").index[0]) if tail_d is None
+                         else int(tail_d[:m].argmin()))  # a draft's distance does not depend on the others
     if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
         out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
     return out
@@ -280,6 +281,7 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
     import onpolicy_verifier as ov
 
     from lerobot_policy_advla.demo.metaworld_data import _reset
+    from lerobot_policy_advla.verifier import coherence_distances
 
     cfg, model = policy.config, policy.model
     H, A, M = cfg.chunk_size, cfg.action_feature.shape[0], args.num_drafts
@@ -297,12 +299,11 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
         err, near = per_mode.min(0), per_mode.argmin(0)  # (M,): error to the nearest mode, which mode
         mean = raw.mean(0)  # (H, A)
         mean_per_mode = np.array([((mean - labels[m]) ** 2).mean() for m in MODES])
-        chosen = picks(model, prefix, drafts, err, tail)
+        tail_d = None if tail is None else coherence_distances(drafts, tail[None])[0]  # (M,) distance to the plan
+        chosen = picks(model, prefix, drafts, err, tail_d)
         extra = {"draft_modes": [MODES[i] for i in near]}
-        if tail is not None:  # every draft's distance to the plan (what `calibrate` reads)
-            from lerobot_policy_advla.verifier import coherence_distances
-
-            extra["tail_d"] = coherence_distances(drafts, tail[None])[0].tolist()
+        if tail_d is not None:  # what `calibrate` reads
+            extra["tail_d"] = tail_d.tolist()
         for name, threshold in (getattr(args, "coherence_thresholds", None) or {}).items():
             # the policy's own adaptive-M coherent path on the same noises, at each calibrated threshold
             if tail is None:

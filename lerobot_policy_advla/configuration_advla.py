@@ -319,7 +319,8 @@ class ADVLAConfig(PreTrainedConfig):
         _check_positive("coherence_threshold", self.coherence_threshold, allow_zero=True)
         low = 1 if self.selection == "coherent" else 2  # coherent: one draft can agree with the plan
         if self.adaptive_drafts and not low <= self.adaptive_drafts < self.num_drafts:
-            why = "with selection='coherent' one draft can agree with the plan;" if low == 1 else "agreement needs two drafts;"
+            why = ("with selection='coherent' one draft can agree with the plan;" if low == 1
+                   else "agreement needs two drafts;")
             raise ValueError(
                 f"`adaptive_drafts` must be 0 (off) or in [{low}, num_drafts) ({why} at num_drafts it would never "
                 f"save one). Got adaptive_drafts={self.adaptive_drafts}, num_drafts={self.num_drafts}."

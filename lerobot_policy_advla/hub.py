@@ -45,8 +45,8 @@ _NOT_ON_CLI = {"type", "input_features", "output_features", "device", "pretraine
                "push_to_hub", "repo_id", "use_peft"}
 # Draft/verify settings shown in the card, in this order (all are inference-time: overridable at eval).
 DRAFT_VERIFY_FIELDS = ("inference_mode", "num_drafts", "num_steps", "selection", "selection_k", "verify_score",
-                       "adaptive_drafts", "draft_agreement", "coherence_threshold", "action_codec", "fast_scale", "codec_num_bins",
-                       "max_action_tokens", "ar_invalid_fallback", "verify_rounds", "verify_keep", "renoise_time",
+                       "adaptive_drafts", "draft_agreement", "coherence_threshold", "action_codec", "fast_scale",
+                       "codec_num_bins", "max_action_tokens", "ar_invalid_fallback", "verify_rounds", "verify_keep", "renoise_time",
                        "verify_head", "verify_head_weight", "verify_lm")
 
 

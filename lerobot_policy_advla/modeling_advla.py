@@ -693,10 +693,7 @@ class ADVLAModel(nn.Module):
             return ADVLAOutput(actions=drafts.mean(1), drafts=drafts, num_drafted=torch.full((B,), M, device=drafts.device))
         if self.config.selection == "coherent" and coherence_tail is not None:  # continue the last chunk, no verify
             dist = coherence_distances(drafts, coherence_tail.to(drafts.device))  # (B, M)
-            index = dist.argmin(1)  # (B,)
-            return ADVLAOutput(actions=drafts[torch.arange(B, device=drafts.device), index], drafts=drafts,
-                               chosen=index, num_drafted=torch.full((B,), M, device=drafts.device), verify_passes=0,
-                               coherence=dist.gather(1, index[:, None])[:, 0])
+            return self._coherent_output(drafts, dist, dist.argmin(1), torch.full((B,), M, device=drafts.device))
         scores, head = self.score_drafts(prefix, drafts)  # (B, M)
         passes = int(self.config.verify_lm)
         if self.config.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
@@ -758,20 +755,29 @@ class ADVLAModel(nn.Module):
         runs it; the others draft the other M - m0 from the noises fixed M would use and run the nearest of all
         M, so their chunk equals fixed-M coherent's exactly. No verify pass either way."""
         c = self.config
-        B, m0 = prefix.pad_mask.shape[0], c.adaptive_drafts
-        rows = torch.arange(B, device=prefix.pad_mask.device)
+        m0 = c.adaptive_drafts
         noise = self.fixed_m_noise(prefix, M, noise, generator)  # (B, M, H, A)
         drafts = self.draft(prefix, m0, noise=noise[:, :m0], **rtc_kwargs)  # (B, m0, H, A)
-        dist = coherence_distances(drafts, tail.to(drafts.device))  # (B, m0)
+        tail = tail.to(drafts.device)
+        dist = coherence_distances(drafts, tail)  # (B, m0)
         agree = dist.min(1).values <= c.coherence_threshold  # (B,)
         if not bool(agree.all()):
             rest = self.draft(prefix, M - m0, noise=noise[:, m0:], **rtc_kwargs)  # (B, M - m0, H, A)
             drafts = torch.cat([drafts, rest], dim=1)  # (B, M, H, A)
-            dist = torch.cat([dist, coherence_distances(rest, tail.to(rest.device))], dim=1)  # (B, M)
+            dist = torch.cat([dist, coherence_distances(rest, tail)], dim=1)  # (B, M)
         index = torch.where(agree, dist[:, :m0].argmin(1), dist.argmin(1))  # (B,)
         num = torch.where(agree, torch.full_like(index, m0), torch.full_like(index, drafts.shape[1]))  # (B,)
-        return ADVLAOutput(actions=drafts[rows, index], drafts=drafts, chosen=index, num_drafted=num, agreed=agree,
-                           verify_passes=0, coherence=dist.gather(1, index[:, None])[:, 0])
+        out = self._coherent_output(drafts, dist, index, num)
+        out.agreed = agree
+        return out
+
+    @staticmethod
+    def _coherent_output(drafts: Tensor, dist: Tensor, index: Tensor, num_drafted: Tensor) -> ADVLAOutput:
+        """A coherent pick (no verify pass): drafts (B, M, H, A), their distances to the plan (B, M), the
+        executed index (B,) and the drafts made per sample (B,)."""
+        rows = torch.arange(drafts.shape[0], device=drafts.device)
+        return ADVLAOutput(actions=drafts[rows, index], drafts=drafts, chosen=index, num_drafted=num_drafted,
+                           verify_passes=0, coherence=dist[rows, index])
 
     # ---- AR decoding (the "Model-FAST" baseline) -----------------------------------------------------------
 
