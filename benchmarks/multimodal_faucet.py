@@ -397,21 +397,24 @@ def stage_calibrate(out: Path, args) -> dict:
     executed = np.array([min(x["tail_d"]) for _, x in later])
     first = np.array([x["tail_d"][0] for _, x in later])
     plan_mode = [prev["mode coherent"] for prev, _ in later]  # the mode of the chunk whose tail is the plan
+
+    def on_other_mode(pick, keep) -> float:  # share of the kept later chunks whose picked draft leaves the plan's mode
+        hits = [x["draft_modes"][pick(x)] != m for (_, x), m, k in zip(later, plan_mode, keep, strict=True) if k]
+        return float(np.mean(hits)) if hits else float("nan")
+
     table = []
     for q in (0.5, 0.75, 0.9, 0.95, 0.99):
         thr = float(np.quantile(executed, q))
         acc = first <= thr
-        wrong = [x["draft_modes"][0] != m for (_, x), m, a in zip(later, plan_mode, acc, strict=True) if a]
         table.append({"quantile": q, "threshold": thr, "first_accepted": float(acc.mean()),
                       "drafts_per_later_chunk": float(acc.mean() * ADAPTIVE_FIRST + (1 - acc.mean()) * M),
-                      "accepted_on_other_mode": float(np.mean(wrong)) if wrong else float("nan")})
+                      "accepted_on_other_mode": on_other_mode(lambda x: 0, acc)})
     chosen = next(t for t in table if t["quantile"] == CALIBRATION_QUANTILE)
     # the same label check for what fixed M runs (the nearest of M) and for the first draft unthresholded: a
     # draft far from both labels gets an arbitrary "mode", so these are the rates to compare with
-    baselines = {"nearest_of_m": float(np.mean([x["draft_modes"][int(np.argmin(x["tail_d"]))] != m
-                                                for (_, x), m in zip(later, plan_mode, strict=True)])),
-                 "first_draft": float(np.mean([x["draft_modes"][0] != m for (_, x), m in zip(later, plan_mode,
-                                                                                                strict=True)]))}
+    every = [True] * len(later)
+    baselines = {"nearest_of_m": on_other_mode(lambda x: int(np.argmin(x["tail_d"])), every),
+                 "first_draft": on_other_mode(lambda x: 0, every)}
     result = {"budget": budget, "threshold": chosen["threshold"], "quantile": CALIBRATION_QUANTILE,
               "on_other_mode_baselines": baselines,
               "later_chunks": len(later), "episodes": len(run["episodes"]), "num_drafts": M, "table": table,
@@ -440,8 +443,9 @@ LATENCY_VARIANTS = {"diffusion": {"inference_mode": "diffusion", "selection": "a
 
 def stage_latency(out: Path, args) -> dict:
     """Per-chunk latency (batch 1, interleaved rounds, `verification_sweep.time_variants`) on held-out frames:
-    `diffusion`, the paper's `adv`, the drafts' mean and `coherent` on a chunk after the first (tail given, so
-    no verify pass; an episode's first chunk costs what `adv (paper)` does)."""
+    `diffusion`, the paper's `adv` (at M = 8 and `FEWER_DRAFTS`), the drafts' mean, and `coherent` on a chunk
+    after the first (tail given, so no verify pass) at those M and with adaptive M, its first draft accepted
+    or not; an episode's first chunk costs what `adv (paper)` at its M does (`episode_latency`)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from verifier import load_policy
 
