@@ -84,7 +84,7 @@ def train_command(out: Path, steps: int, save_freq: int) -> list[str]:
         f"--policy.scheduler_decay_steps={steps}", f"--dataset.repo_id={vs.REPO_ID}",
         f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}", f"--steps={steps}",
         "--batch_size=8", "--num_workers=1", f"--save_freq={save_freq}", "--log_freq=50", "--seed=1000",
-        "--wandb.enable=false", f"--output_dir={out / 'train'}",
+        "--trackio.enable=false", f"--output_dir={out / 'train'}",
     ]
 
 

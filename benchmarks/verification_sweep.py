@@ -125,7 +125,7 @@ def smolvla_train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_F
         "--policy.scheduler_warmup_steps=100", f"--policy.scheduler_decay_steps={steps}",
         f"--dataset.repo_id={REPO_ID}", f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}",
         f"--steps={steps}", "--batch_size=8", "--num_workers=1", f"--save_freq={save_freq}", "--log_freq=300",
-        "--seed=1000", "--wandb.enable=false", f"--output_dir={out / 'smolvla_train'}",
+        "--seed=1000", "--trackio.enable=false", f"--output_dir={out / 'smolvla_train'}",
     ]
 
 

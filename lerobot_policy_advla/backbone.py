@@ -452,6 +452,8 @@ def _build_tiny(spec: TinySpec) -> SmolVLMBackbone:
 
 
 def _torch_dtype(dtype) -> torch.dtype:
+    if dtype is None:  # LeRobot's base `dtype` default: PyTorch's default
+        return torch.float32
     if isinstance(dtype, torch.dtype):
         return dtype
     return {"bfloat16": torch.bfloat16, "float32": torch.float32, "float16": torch.float16}[dtype]

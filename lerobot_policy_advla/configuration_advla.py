@@ -10,9 +10,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
+import torch
+
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+VLM_DTYPES = (torch.float32, torch.bfloat16)  # `dtype` (LeRobot's base field) values ADVLA's VLM accepts
 
 TINY_BACKBONE = "tiny"  # reserved `vlm_model_name`: the built-in, offline, random-init SmolVLM-architecture model
 
@@ -24,7 +28,6 @@ VerifyScore = Literal["mean", "sum", "grammar_mean"]
 ActionCodecName = Literal["textual_fast", "bins"]
 ArFallback = Literal["diffusion", "error"]
 ActionFrame = Literal["absolute", "chunk_relative"]
-DType = Literal["float32", "bfloat16"]
 Drafter = Literal["flow", "masked", "both"]
 VerifyHead = Literal["none", "value"]
 ExpertContextName = Literal["final", "layers"]
@@ -143,7 +146,9 @@ class ADVLAConfig(PreTrainedConfig):
             own AdamW param group; the schedule scales both groups alike); 1 = one learning rate for everything.
             Applied through `get_optim_params`, i.e. with lerobot-train's `use_policy_training_preset` (its
             default); without the preset LeRobot optimizes `policy.parameters()` at one learning rate.
-        dtype: ``bfloat16`` makes `lerobot-train` use bf16 mixed precision (GPUs); ``float32`` otherwise.
+        dtype: LeRobot's base field (`torch.dtype | None`): the VLM's parameter storage dtype, ``bfloat16`` or
+            ``float32`` (None: float32); the expert stays float32. bf16 *training* is LeRobot's accelerator:
+            ``--accelerator.mixed_precision=bf16``. A 0.6.1-era ``config.json`` string decodes unchanged.
         action_frame: ``absolute`` targets, or ``chunk_relative`` deltas w.r.t. the state at chunk start.
         rtc_config: Real-time chunking guidance for the drafts (`lerobot-rollout --inference.type=rtc`).
 
@@ -253,7 +258,6 @@ class ADVLAConfig(PreTrainedConfig):
     time_sampling_scale: float = 0.999
     time_sampling_offset: float = 0.001
     action_frame: ActionFrame = "absolute"
-    dtype: DType = "float32"
 
     # Training presets (AdamW + cosine decay with warmup, as SmolVLA)
     optimizer_lr: float = 1e-4
@@ -303,7 +307,12 @@ class ADVLAConfig(PreTrainedConfig):
         _check_choice("action_codec", self.action_codec, ActionCodecName)
         _check_choice("ar_invalid_fallback", self.ar_invalid_fallback, ArFallback)
         _check_choice("action_frame", self.action_frame, ActionFrame)
-        _check_choice("dtype", self.dtype, DType)
+        if self.dtype is not None and self.dtype not in VLM_DTYPES:
+            raise ValueError(
+                f"`dtype` must be one of {[str(d).removeprefix('torch.') for d in VLM_DTYPES]} (the VLM's parameter "
+                f"dtype) or unset. Got {self.dtype!r}. For bf16 mixed-precision training pass "
+                "--accelerator.mixed_precision=bf16."
+            )
         for name in ("gradient_checkpointing", "freeze_vision_encoder", "train_vlm"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be true or false. Got {getattr(self, name)!r}.")

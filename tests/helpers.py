@@ -135,7 +135,7 @@ def tiny_train_args(dataset_root, output_dir, steps: int, extra=()) -> list[str]
         f"--save_freq={steps}",
         "--log_freq=5",
         f"--output_dir={output_dir}",
-        "--wandb.enable=false",
+        "--trackio.enable=false",
         "--seed=1000",
         *TINY_TRAIN_POLICY,
         *extra,

@@ -435,7 +435,7 @@ def test_lerobot_train_20_steps_then_the_checkpoint_drives_the_policy(family, fa
         "--policy.num_drafts=4", "--policy.expert_hidden_size=64", "--policy.expert_num_layers=2",
         "--policy.optimizer_lr=1e-3", "--policy.scheduler_warmup_steps=5", *extra,
         "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}", f"--steps={steps}", "--batch_size=2",
-        "--num_workers=0", f"--save_freq={steps}", "--log_freq=5", f"--output_dir={out}", "--wandb.enable=false",
+        "--num_workers=0", f"--save_freq={steps}", "--log_freq=5", f"--output_dir={out}", "--trackio.enable=false",
         "--seed=1000",
     ], cwd=tmp_path)
     losses = [float(m) for m in re.findall(r"step:\S+ .*? loss:([0-9.]+)", proc.stdout + proc.stderr)]
@@ -585,7 +585,7 @@ def test_lerobot_train_lora_adapts_exactly_the_familys_targets_and_the_expert(fa
         cli("lerobot-train"), f"--policy.path={tmp_path / 'base'}", "--peft.method_type=LORA", "--peft.r=4",
         "--policy.optimizer_lr=1e-2", "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}",
         f"--steps={steps}", "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1",
-        f"--output_dir={tmp_path / 'out'}", "--wandb.enable=false", "--seed=1000", "--policy.device=cpu",
+        f"--output_dir={tmp_path / 'out'}", "--trackio.enable=false", "--seed=1000", "--policy.device=cpu",
     ], cwd=tmp_path)
     ckpt = tmp_path / "out" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 

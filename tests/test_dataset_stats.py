@@ -18,7 +18,7 @@ def _finetune(src, dataset, out, cwd):
     return [cli("lerobot-train"), f"--policy.path={src}", "--policy.device=cpu", "--dataset.repo_id=local/advla_const",
             f"--dataset.root={dataset}", f"--dataset.episodes={json.dumps(TINY_TRAIN_EPISODES)}", "--steps=2",
             "--batch_size=4", "--num_workers=0", "--save_freq=2", "--log_freq=1", f"--output_dir={out}",
-            "--wandb.enable=false", "--seed=1000"]
+            "--trackio.enable=false", "--seed=1000"]
 
 
 @pytest.mark.slow  # heavy tier: three CLI runs (77 s); the refusal itself is in test_verify_extensions.py

@@ -117,7 +117,7 @@ def pushed(tmp_path_factory):
         f"--policy.default_task={TASK}", "--policy.push_to_hub=true", f"--policy.repo_id={REPO_ID}",
         "--dataset.repo_id=local/pusht_tiny", f"--dataset.root={dataset}", f"--steps={STEPS}", "--batch_size=2",
         "--num_workers=0", f"--save_freq={STEPS}", "--log_freq=1", f"--output_dir={root / 'out'}",
-        "--wandb.enable=false", "--seed=1000", *SMALL,
+        "--trackio.enable=false", "--seed=1000", *SMALL,
     ]
     os.environ["ADVLA_HUB_CAPTURE"] = str(capture)  # inherited by run_cli's subprocess
     try:

@@ -22,7 +22,7 @@ import pytest
 import torch
 from helpers import ACTION_DIM, cli, raw_batch, run_cli, tiny_config
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from lerobot.rollout.inference.rtc import supports_rtc_inference
+from lerobot.inference.rtc import supports_rtc_inference
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
@@ -61,7 +61,7 @@ def train_args(repo_id: str, root: Path, out: Path, policy: list[str]) -> list[s
     return [
         cli("lerobot-train"), *policy, "--policy.device=cpu", f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}", "--steps=2", "--batch_size=4", "--num_workers=0", "--save_freq=2",
-        "--log_freq=1", f"--output_dir={out}", "--wandb.enable=false", "--seed=1000",
+        "--log_freq=1", f"--output_dir={out}", "--trackio.enable=false", "--seed=1000",
     ]
 
 

@@ -89,7 +89,7 @@ def train_args(dataset: Path, out: Path, steps: int, save_freq: int, *extra: str
         "--policy.type=advla", "--policy.vlm_model_name=tiny", "--policy.device=cpu",
         "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}", f"--steps={steps}", "--batch_size=2",
         "--num_workers=0", f"--save_freq={save_freq}", "--log_freq=1", f"--output_dir={out}",
-        "--wandb.enable=false", "--seed=1000", *SMALL_POLICY, *extra,
+        "--trackio.enable=false", "--seed=1000", *SMALL_POLICY, *extra,
     ]
 
 
@@ -309,7 +309,7 @@ def lora_run(dataset, tmp_path_factory):
         cli("lerobot-train"), f"--policy.path={root / 'base'}", "--peft.method_type=LORA", "--peft.r=4",
         "--policy.optimizer_lr=1e-2", "--dataset.repo_id=local/advla_tiny", f"--dataset.root={dataset}",
         f"--steps={steps}", "--batch_size=2", "--num_workers=0", f"--save_freq={steps}", "--log_freq=1",
-        f"--output_dir={root / 'out'}", "--wandb.enable=false", "--seed=1000", "--policy.device=cpu",
+        f"--output_dir={root / 'out'}", "--trackio.enable=false", "--seed=1000", "--policy.device=cpu",
     ], cwd=root)
     ckpt = root / "out" / "checkpoints" / f"{steps:06d}" / "pretrained_model"
     return {"base": root / "base", "ckpt": ckpt, "log": proc.stdout + proc.stderr, "meta": meta, "cfg": cfg,

@@ -298,7 +298,7 @@ def test_lerobot_train_adds_and_trains_a_head_on_a_checkpoint(tmp_path, tiny_che
                     "--dataset.repo_id=local/advla_tiny", f"--dataset.root={tiny_checkpoint['dataset']}",
                     f"--dataset.episodes={json.dumps(TINY_TRAIN_EPISODES)}", "--steps=6", "--batch_size=4",
                     "--num_workers=0", "--save_freq=6", "--log_freq=3", f"--output_dir={out}",
-                    "--wandb.enable=false", "--seed=1000"], cwd=tmp_path)
+                    "--trackio.enable=false", "--seed=1000"], cwd=tmp_path)
     assert "loss_head:" in proc.stdout + proc.stderr and "head_pair_acc:" in proc.stdout + proc.stderr
     saved = load_file(out / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
     source = load_file(src / "model.safetensors")

@@ -397,7 +397,7 @@ def test_converted_dataset_trains_advla_with_lerobot_train(converted, tmp_path):
         "--num_workers=0",
         "--save_freq=3",
         "--log_freq=1",
-        "--wandb.enable=false",
+        "--trackio.enable=false",
         f"--output_dir={out}",
     ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)

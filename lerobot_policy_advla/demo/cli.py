@@ -111,7 +111,7 @@ def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path, *
         f"--save_freq={save_freq or plan.steps}",
         f"--log_freq={log_freq(plan)}",
         f"--seed={plan.seed}",
-        "--wandb.enable=false",
+        "--trackio.enable=false",
         f"--output_dir={out}",
     ]
 
