@@ -58,7 +58,7 @@ def test_summary(recorded):
 
 
 def test_dataset_layout(recorded):
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
     summary, ds = recorded
     assert ds.fps == 80
@@ -76,7 +76,7 @@ def test_dataset_layout(recorded):
 
 
 def test_frames_and_state_match_lerobot_eval(recorded):
-    """Stored frames == make_env + preprocess_observation + resize_image for the same seed and actions."""
+    """Stored frames == make_env + prepare_canonical_observation + resize_image for the same seed and actions."""
     summary, ds = recorded
     # episode 0: first 3 frames, driven by the stored actions
     assert md.frame_match_error(ds, 0, n_frames=3) <= 0.5 + 1e-3
@@ -140,7 +140,7 @@ def test_resize_image_is_the_interpolate_call():
 def test_multitask_recording_keeps_each_task_contiguous_with_its_own_instruction(tmp_path):
     """Two tasks into one dataset: task i holds episodes i*n .. (i+1)*n - 1, every frame labelled with its task."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
     tasks = [TASK, "coffee-button-v3"]
     summaries = md.record_metaworld_multitask(tasks, tmp_path / "mt", n_episodes=1, seed_start=22, max_steps=60,

@@ -2,15 +2,14 @@
 
 A policy trained on these frames sees, at eval time, what it saw in training (exactly, up to the video encoding):
 
-- ``observation.image``: lerobot's own ``MetaworldEnv`` render path (``corner2`` camera with lerobot's camera tweak,
-  metaworld's ``env.render()`` at default quality, flipped on both axes), then lerobot's ``preprocess_observation``
-  (uint8 HWC -> float32 CHW in [0, 1]), then :func:`resize_image` to ``image_size`` (bilinear, antialias), rounded
-  to uint8. At eval the policy must apply :func:`resize_image` to the 480 px frame itself. Stored as ``video`` by
+- ``observation.image``: lerobot's own ``MetaworldEnv`` render path (``lerobot.sim.integrations.metaworld``:
+  ``corner2`` camera with lerobot's camera tweak, metaworld's ``env.render()`` at default quality, flipped on both
+  axes), then lerobot-eval's observation path (the integration's ``canonical_observation``, then
+  ``prepare_canonical_observation``: uint8 HWC -> float32 CHW in [0, 1]), then :func:`resize_image` to
+  ``image_size`` (bilinear, antialias), rounded to uint8. At eval the policy must apply :func:`resize_image` to the 480 px frame itself. Stored as ``video`` by
   default (LeRobot's default: MP4, AV1, g=2, crf 30): lossy, a loaded frame is ~3/255 from the eval frame on
-  average (4% of pixels by more than 10/255, at 128 px), and lerobot-train reads it ~3x faster than PNG images
-  (benchmarks/data_loading.py; LeRobot 0.6.1 decodes every camera image of all chunk rows of an image dataset).
-  ``use_videos=False`` stores PNG images (``image`` dtype) instead: exact, within 0.5/255 of the eval frame (the
-  rounding); read them fast with ``ADVLA_COLUMN_QUERY=1`` (``lerobot_policy_advla/column_query.py``).
+  average (4% of pixels by more than 10/255, at 128 px). ``use_videos=False`` stores PNG images (``image`` dtype)
+  instead: exact, within 0.5/255 of the eval frame (the rounding).
 - ``observation.state``: the 4-D ``agent_pos`` (``raw_obs[:4]``: hand xyz, gripper opening), float32.
 - ``action``: the scripted expert's action clipped to the action space [-1, 1]. This is also what is executed, and it
   moves the robot exactly as the unclipped action would (metaworld clips xyz to [-1, 1] and MuJoCo clamps the gripper
@@ -26,9 +25,9 @@ millisecond a step, rendering ~100-200 ms a frame, and rendering does not change
 costs nothing to speak of. A kept episode holds the frames up to and including the one whose action produced the
 first success, plus ``frames_after_success`` more (capped at the env's 500-step limit).
 
-Why not step lerobot's ``MetaworldEnv`` itself: its ``step`` calls ``self.reset()`` (unseeded) as soon as the task
-succeeds, so the frames after success would come from a new, random scene. The recorder steps the raw metaworld env
-(``MetaworldEnv._env``) and renders through ``MetaworldEnv._format_raw_obs``, the same call ``reset``/``step`` make.
+Why not step lerobot's ``MetaworldEnv`` itself: its ``step`` renders every frame, and the screening must not. The
+recorder steps the raw metaworld env (``MetaworldEnv._env``, reset and seeded as ``MetaworldEnv.reset`` does) and
+renders through ``MetaworldEnv._format_raw_obs``, the same call ``reset``/``step`` make.
 
 Speed on the 2-core dev box, idle: ~96 ms a recorded frame (render 82 ms at 480 px, preprocess + resize 1 ms, PNG
 write ~6 ms; writing video took about half the PNG time, under load), i.e. ~7.3 s an episode of
@@ -57,7 +56,7 @@ from ..video_backend import quiet_video_encoding
 
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.envs.metaworld import MetaworldEnv
+    from lerobot.sim.integrations.metaworld import MetaworldEnv
 
 # Without a GL platform MetaWorld's renderer fails ("an OpenGL platform library has not been loaded"); EGL works
 # headless. This only takes effect if mujoco has not been imported yet.
@@ -87,9 +86,11 @@ def resize_image(image: torch.Tensor, size: int) -> torch.Tensor:
 
 def policy_image(pixels: np.ndarray, image_size: int) -> torch.Tensor:
     """What lerobot-eval feeds the policy for one raw env frame (H, W, 3) uint8, resized: float32 (3, s, s)."""
-    from lerobot.envs.utils import preprocess_observation
+    from lerobot.envs.utils import prepare_canonical_observation
+    from lerobot.sim.integrations.utils import canonical_observation
 
-    image = preprocess_observation({"pixels": pixels[None]})[IMAGE_KEY]  # (1, 3, H, W) float32 in [0, 1]
+    obs = canonical_observation({"pixels": pixels})  # what LocalVectorEnv returns for one env, (H, W, 3) uint8
+    image = prepare_canonical_observation({IMAGE_KEY: obs[IMAGE_KEY][None]})[IMAGE_KEY]  # (1, 3, H, W) in [0, 1]
     return resize_image(image, image_size)[0]
 
 
@@ -152,7 +153,7 @@ class RecordSummary:
 
 def _make_recording_env(task: str) -> MetaworldEnv:
     try:
-        from lerobot.envs.metaworld import TASK_DESCRIPTIONS, MetaworldEnv
+        from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS, MetaworldEnv
     except ImportError as err:
         raise ImportError(
             "Recording MetaWorld demos needs metaworld: pip install 'lerobot_policy_advla[sim]'"
@@ -401,22 +402,23 @@ def eval_env_observations(
     """The observations lerobot-eval would feed a policy that takes `actions` from `seed`, image resized.
 
     Built the way `lerobot-eval --env.type=metaworld --env.task=<task>` builds them (`make_env` with the env config,
-    a `SyncVectorEnv`, `reset(seed=[seed])`, `preprocess_observation`), then :func:`resize_image`. Returns
-    `observation.image` (n, 3, s, s) and `observation.state` (n, 4), float32, n = len(actions) + 1: the observation
-    after reset, then after each action. Pass no action past the episode's first success (MetaworldEnv then resets).
+    LeRobot's `LocalVectorEnv`, `reset(seed=[seed])`, `prepare_canonical_observation`), then :func:`resize_image`.
+    Returns `observation.image` (n, 3, s, s) and `observation.state` (n, 4), float32, n = len(actions) + 1: the
+    observation after reset, then after each action. Actions past the episode's end (success) are not executed:
+    the vector env keeps its last observation until the next reset.
     """
-    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+    from lerobot.envs.configs import MetaworldEnvConfig
     from lerobot.envs.factory import make_env
-    from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+    from lerobot.envs.utils import prepare_canonical_observation
 
     envs = make_env(MetaworldEnvConfig(task=task), n_envs=1, use_async_envs=False)  # {task: {0: vec_env}}
     vec_env = envs[task][0]
     try:
-        observation, _ = vec_env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
-        observations = [preprocess_observation(observation)]
+        observation, _ = vec_env.reset(seed=[seed])
+        observations = [prepare_canonical_observation(observation)]
         for action in np.asarray(actions, dtype=np.float32):
             observation, *_ = vec_env.step(action[None])
-            observations.append(preprocess_observation(observation))
+            observations.append(prepare_canonical_observation(observation))
     finally:
         vec_env.close()
     return {
