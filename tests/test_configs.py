@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from helpers import cli, run_cli
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -64,7 +65,8 @@ def test_our_configs_are_all_present():
 def test_hub_gpu_recipes_name_their_vlm_cuda_bf16_and_their_env_matches_the_dataset(name):
     cfg = parse(name)
     policy = cfg.policy
-    assert (policy.vlm_model_name, policy.load_vlm_weights, policy.dtype) == (HUB_VLM[name], True, "bfloat16")
+    # dtype: LeRobot's base field, the JSON string decoded to a torch.dtype (the VLM's parameter storage dtype)
+    assert (policy.vlm_model_name, policy.load_vlm_weights, policy.dtype) == (HUB_VLM[name], True, torch.bfloat16)
     if "qwen" in name:  # Qwen2.5-VL takes sides that are multiples of 28 (224: 64 tokens per camera)
         assert policy.image_size is not None and policy.image_size % 28 == 0
     # The file asks for CUDA (the parsed config falls back to the CPU on a machine without one).
@@ -79,26 +81,49 @@ def test_hub_gpu_recipes_name_their_vlm_cuda_bf16_and_their_env_matches_the_data
 def env_policy_features(cfg) -> dict[str, int | None]:
     """{key: width (None for a camera)} of what the policy receives from `cfg.env` in lerobot-eval.
 
-    MetaWorld's features are used as they are. LIBERO's env preprocessor (`LiberoProcessorStep`) replaces the raw
-    `observation.state.*` entries by one `observation.state` = eef_pos (3) + eef orientation as axis-angle (3,
-    from the quaternion) + gripper_qpos (2), as offline-feasibility.md section 2 measured.
+    LeRobot 0.7 env configs declare no features: lerobot-eval reads them from the simulator's descriptor
+    (`descriptor_features`), after the env's own preprocessor (LIBERO's integration already builds the 8-D
+    `observation.state`: eef pos + axis-angle + gripper qpos). The sim is built once per env section.
     """
+    from lerobot.configs import PipelineFeatureType
     from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot.envs.utils import env_to_policy_features
 
-    raw = env_to_policy_features(cfg.env)
-    out = {k: None if f.type.value == "VISUAL" else f.shape[0] for k, f in raw.items()}
+    observed = _sim_features(cfg.env)
     env_pre, _ = make_env_pre_post_processors(env_cfg=cfg.env, policy_cfg=cfg.policy)
-    if "LiberoProcessorStep" in [type(s).__name__ for s in env_pre.steps]:
-        parts = {k: out.pop(k) for k in list(out) if k.startswith("observation.state.")}
-        out["observation.state"] = parts["observation.state.eef_pos"] + 3 + parts["observation.state.gripper_qpos"]
-        assert parts["observation.state.eef_quat"] == 4  # the quaternion that becomes axis-angle
-    return out
+    action = observed.pop("action")
+    observed = env_pre.transform_features({PipelineFeatureType.OBSERVATION: observed,
+                                           PipelineFeatureType.ACTION: {}})[PipelineFeatureType.OBSERVATION]
+    out = {k: None if f.type.value == "VISUAL" else f.shape[0] for k, f in observed.items()}
+    return {**out, "action": action.shape[0]}
 
 
-def test_pusht_config_sets_the_task_the_env_does_not_give():
+_SIM_FEATURES: dict[str, dict] = {}
+
+
+def _sim_features(env_cfg) -> dict:
+    """descriptor_features of the env's simulator, built once per distinct `sim_settings()`."""
+    from lerobot.envs import descriptor_features, make_task_env
+
+    from lerobot_policy_advla.envs import link_libero_assets_if_installed
+
+    key = json.dumps(env_cfg.sim_settings(), sort_keys=True, default=str)
+    if key not in _SIM_FEATURES:
+        link_libero_assets_if_installed()
+        env = make_task_env(env_cfg, n_envs=1)
+        try:
+            _SIM_FEATURES[key] = descriptor_features(env.descriptor)
+        finally:
+            env.close()
+    return dict(_SIM_FEATURES[key])
+
+
+def test_pusht_config_sets_the_task_its_dataset_was_recorded_with():
+    """`default_task` is the prompt when a task string is empty; it is the instruction LeRobot's PushT env gives
+    in lerobot-eval (the reference dataset's), so training and evaluation prompts are the same."""
+    from lerobot.envs.configs import _REFERENCE_INSTRUCTIONS
+
     cfg = parse("pusht_tiny")
-    assert cfg.policy.default_task and cfg.env.type == "pusht"
+    assert cfg.env.type == "pusht" and cfg.policy.default_task == _REFERENCE_INSTRUCTIONS[cfg.env.task]
 
 
 def write_dataset(root: Path, repo_id: str, image_key: str, side: int, state_dim: int, action_dim: int,
