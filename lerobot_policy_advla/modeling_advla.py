@@ -415,7 +415,7 @@ class ADVLAModel(nn.Module):
         pos = self.backbone.continue_positions(prefix.next_position.repeat_interleave(repeats, 0), N)
         hidden, _ = self.backbone.run_lm(block, self._attention_mask(allowed, block.dtype), pos,
                                          past_key_values=cache, use_cache=True)  # (B*M, N, D)
-        cache.crop(P)
+        cache.crop(P - cache.get_seq_length())  # back to the P prefix tokens (transformers 5.22 takes a negative count)
         return head.logits(hidden)
 
     @torch.no_grad()
@@ -1184,14 +1184,7 @@ class ADVLAPolicy(PreTrainedPolicy):
             d["verify_passes"] = out.verify_passes
         return d
 
-    # ---- Hub and PEFT hooks (LeRobot's push_model_to_hub / wrap_with_peft call these) ----------------------
-
-    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None):
-        """ADVLA's card (install line, base VLM, draft/verify settings, exact commands), rendered offline."""
-        from .hub import generate_model_card
-
-        return generate_model_card(self.config, dataset_repo_id, license=license, tags=tags, cfg=cfg,
-                                   dataset_meta=dataset_meta)
+    # ---- PEFT hook (LeRobot's wrap_with_peft calls it; the Hub model card is hub.py's, from the config alone) --
 
     def _get_default_peft_targets(self) -> dict:
         """`--peft.method_type=LORA` defaults: LoRA on the VLM text model's q/k/v/o attention projections (the
