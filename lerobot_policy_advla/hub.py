@@ -1,23 +1,36 @@
 """Hub side of ADVLA: the model card that `lerobot-train --policy.push_to_hub=true` uploads.
 
-How a push works in LeRobot 0.6.1 (`lerobot_train.py` at the end of training, `PreTrainedPolicy.push_model_to_hub`):
+How a push works in LeRobot 0.7 (`lerobot_train.py` calls `common.train_utils.publish_trained_model` after
+training; `_push_bundle` makes the commits, each `HfApi().create_repo(exist_ok=True)` + one `upload_folder`):
 
-    HfApi().create_repo(repo_id, exist_ok=True)                     network
-    save_pretrained(tmp)  -> config.json, model.safetensors          (adapter_* files with --peft.*)
-    self.generate_model_card(...) -> README.md                      <- ADVLAPolicy delegates to this module
-    cfg.save_pretrained(tmp) -> train_config.json
-    HfApi().upload_folder(tmp, allow_patterns=[*.safetensors, *.json, *.yaml, *.md])   network, one commit
-    preprocessor.push_to_hub(repo_id), postprocessor.push_to_hub(repo_id)              same two calls each:
-        policy_preprocessor.json + policy_preprocessor_step_<i>_normalizer_processor.safetensors (the stats),
-        policy_postprocessor.json + policy_postprocessor_step_<i>_unnormalizer_processor.safetensors
+    policy.push_to_hub(repo_id)       -> config.json, model.safetensors          (skipped with --peft.*)
+    preprocessor.push_to_hub(repo_id) -> policy_preprocessor.json + its normalizer stats (.safetensors)
+    postprocessor.push_to_hub(repo_id)-> policy_postprocessor.json + its unnormalizer stats
+    bundle                            -> README.md = train_utils.generate_model_card(model_cfg, cfg, dataset_meta),
+                                         train_config.json (+ the PEFT adapter and config.json with --peft.*)
 
 The repo then has the layout of a `checkpoints/<step>/pretrained_model/` folder, so `--policy.path=<user>/<name>`
 loads it in every LeRobot CLI (with the plugin installed).
 
-The card says how to install the plugin, names the base VLM (`base_model` metadata, only for a Hub id), the
-draft/verify settings, and the exact train, eval and rollout commands. It renders offline: nothing here makes a
-network call. (LeRobot's own `generate_model_card` ends with `ModelCard.validate()`, which POSTs the card to
-huggingface.co/api/validate-yaml; the Hub validates the metadata on upload anyway, so it is skipped here.)
+Why this module wraps a LeRobot function: in 0.7 the card is rendered by the free function
+`lerobot.common.train_utils.generate_model_card`, which `_push_bundle` (and `lerobot-convert-dcp`) look up in that
+module at call time; it has no per-policy hook (0.6.1's `PreTrainedPolicy.generate_model_card` method is gone)
+and renders only LeRobot's generic template. `install()` (run once at plugin import) therefore replaces that
+module attribute by `generate_model_card` below, which:
+  * for every config that is not an `ADVLAConfig` calls LeRobot's function unchanged (same arguments, same card);
+  * for ADVLA configs calls LeRobot's function too and keeps its card (metadata, Model Details, Inputs & Outputs,
+    Training Dataset, Training Configuration, How to Get Started, Citation), then adds ADVLA's own content: the
+    plugin's install line and the method (before LeRobot's "Model Details"), and before its "How to Get Started"
+    the base VLM, the training loss `L_AR + lambda * L_FM`, the drafter, the draft/verify settings and inference
+    modes, and the exact train and eval commands. Metadata: LeRobot's, plus the tag `vision-language-action` and,
+    where LeRobot names no `base_model` (it only names a `--policy.path` the Hub confirms), the VLM whose
+    pretrained weights were loaded (`base_model_id`).
+`install()` is idempotent (it wraps LeRobot's function once, however often the plugin is imported) and
+`uninstall()` restores it.
+
+Network: LeRobot's function ends with `ModelCard.validate()`, a POST to huggingface.co/api/validate-yaml (and,
+for a `--policy.path` that is no local folder, a `model_info` lookup unless offline); the extended ADVLA card is
+validated the same way, so an ADVLA push makes two validation POSTs. Nothing else here touches the network.
 
 Heavy imports (huggingface_hub, draccus, lerobot configs) are local to the functions.
 """
@@ -34,6 +47,7 @@ from .configuration_advla import TINY_BACKBONE, ADVLAConfig
 if TYPE_CHECKING:
     from huggingface_hub import ModelCard
     from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.datasets import LeRobotDatasetMetadata
 
 PLUGIN_DIST = "lerobot_policy_advla"
 PAPER_URL = "https://arxiv.org/abs/2603.18091"
@@ -170,23 +184,36 @@ def train_command(config: ADVLAConfig, cfg: TrainPipelineConfig | None, dataset_
     args = ["lerobot-train", "--policy.type=advla", *policy_cli_overrides(config)]
     args.append(f"--dataset.repo_id={dataset_repo_id or '<user>/<dataset>'}")
     if cfg is not None:
-        if cfg.dataset.episodes:
+        if cfg.dataset is not None and cfg.dataset.episodes:
             args.append(f"--dataset.episodes={_cli_value(list(cfg.dataset.episodes))}")
         if cfg.rename_map:
             args.append(f"--rename_map={_cli_value(dict(cfg.rename_map))}")
         args += [f"--steps={cfg.steps}", f"--batch_size={cfg.batch_size}"]
         if cfg.seed is not None:
             args.append(f"--seed={cfg.seed}")
-        if cfg.peft is not None:
-            import dataclasses
-
-            args += [f"--peft.{k}={_cli_value(v)}" for k, v in dataclasses.asdict(cfg.peft).items() if v is not None]
+        args += training_cli_overrides(cfg)
         if cfg.env is not None:
             args += [f"--env.type={cfg.env.type}", *_env_task_args(cfg.env), f"--env_eval_freq={cfg.env_eval_freq}"]
     args += [f"--policy.device={config.device or 'cuda'}", "--output_dir=outputs/train/<run_name>"]
     if config.repo_id:
         args += ["--policy.push_to_hub=true", f"--policy.repo_id={config.repo_id}"]
     return _join(args)
+
+
+def training_cli_overrides(cfg: TrainPipelineConfig) -> list[str]:
+    """`--accelerator.*` flags that differ from LeRobot's defaults (bf16 mixed precision, gradient accumulation),
+    `--ema.*` and `--peft.*` when the run used them."""
+    import dataclasses
+
+    from lerobot.configs.accelerator import AcceleratorConfig
+
+    args = [f"--accelerator.{k}={_cli_value(v)}" for k, v in _diff(cfg.accelerator, AcceleratorConfig())]
+    if cfg.ema is not None:
+        args.append(f"--ema.type={cfg.ema.get_choice_name(type(cfg.ema))}")
+        args += [f"--ema.{k}={_cli_value(v)}" for k, v in _diff(cfg.ema, type(cfg.ema)())]
+    if cfg.peft is not None:
+        args += [f"--peft.{k}={_cli_value(v)}" for k, v in dataclasses.asdict(cfg.peft).items() if v is not None]
+    return args
 
 
 def eval_command(config: ADVLAConfig, cfg: TrainPipelineConfig | None) -> str:
@@ -202,6 +229,15 @@ def eval_command(config: ADVLAConfig, cfg: TrainPipelineConfig | None) -> str:
     return _join(args)
 
 
+def rollout_command(config: ADVLAConfig, robot_type: str | None, task: str | None) -> str:
+    """`lerobot-rollout` of the pushed repo on a robot, with ADVLA's inference-mode flags spelled out."""
+    args = ["lerobot-rollout", "--strategy.type=base", f"--robot.type={robot_type or '<your_robot_type>'}",
+            "--robot.port=<your_robot_port>", f"--policy.path={config.repo_id or '<user>/<policy_repo>'}",
+            f"--policy.inference_mode={config.inference_mode}", f"--policy.num_drafts={config.num_drafts}",
+            f"--task={_cli_value(task or config.default_task or '<your task>')}", "--duration=60"]
+    return _join(args)
+
+
 def _env_task_args(env) -> list[str]:
     task = getattr(env, "task", None)
     return [f"--env.task={_cli_value(task)}"] if task else []
@@ -212,26 +248,25 @@ def _join(args: list[str]) -> str:
     return " \\\n  ".join(args)
 
 
-def card_context(
-    config: ADVLAConfig,
-    dataset_repo_id: str | None,
-    cfg: TrainPipelineConfig | None = None,
-    dataset_meta=None,
-) -> dict[str, Any]:
-    """Everything the template renders: LeRobot's `_build_card_context` plus the ADVLA sections."""
-    from lerobot.policies.pretrained import _build_card_context
+def _hub_dataset_id(cfg: TrainPipelineConfig | None, dataset_meta) -> str | None:
+    if cfg is not None and cfg.dataset is not None:
+        return cfg.dataset.repo_id
+    return getattr(dataset_meta, "repo_id", None)
 
+
+def card_context(config: ADVLAConfig, cfg: TrainPipelineConfig | None = None, dataset_meta=None) -> dict[str, Any]:
+    """What ADVLA's sections render (LeRobot's own sections render from LeRobot's context, untouched)."""
     from . import __version__
 
-    context = _build_card_context(cfg, dataset_meta, config.input_features, config.output_features)
-    vlm = describe_base_vlm(config)
-    context.update(
+    dataset_repo_id = _hub_dataset_id(cfg, dataset_meta)
+    robot_type = getattr(dataset_meta, "robot_type", None)
+    tasks = [str(t) for t in dataset_meta.tasks.index] if dataset_meta is not None else []
+    return dict(
         plugin_dist=PLUGIN_DIST,
         plugin_version=__version__,
         paper_url=PAPER_URL,
         policy_repo_id=config.repo_id,
-        dataset_repo_id=dataset_repo_id,
-        base_vlm=vlm,
+        base_vlm=describe_base_vlm(config),
         draft_verify=draft_verify_settings(config),
         chunk_size=config.chunk_size,
         n_action_steps=config.n_action_steps,
@@ -239,62 +274,100 @@ def card_context(
         drafter=describe_drafter(config),
         mdm_loss_weight=None if config.drafter == "flow" else config.mdm_loss_weight,
         head_loss_weight=None if getattr(config, "verify_head", "none") == "none" else config.verify_head_loss_weight,
-        dtype=config.dtype,
+        dtype=str(config.dtype).removeprefix("torch.") if config.dtype is not None else "float32",
+        mixed_precision=cfg.accelerator.mixed_precision if cfg is not None else None,
         use_peft=bool(cfg is not None and cfg.peft is not None) or config.use_peft,
         train_command=train_command(config, cfg, dataset_repo_id),
         eval_command=eval_command(config, cfg),
+        rollout_command=rollout_command(config, robot_type, tasks[0] if tasks else None),
         default_task=config.default_task,
     )
-    return context
 
 
 def generate_model_card(
-    config: ADVLAConfig,
-    dataset_repo_id: str | None,
-    *,
-    license: str | None = None,
-    tags: list[str] | None = None,
-    cfg: TrainPipelineConfig | None = None,
-    dataset_meta=None,
+    model_cfg, cfg: TrainPipelineConfig | None = None, dataset_meta: LeRobotDatasetMetadata | None = None
 ) -> ModelCard:
-    """The ADVLA model card (metadata + markdown), rendered offline from the config alone (no model needed).
+    """Drop-in for `lerobot.common.train_utils.generate_model_card` (installed there by `install()`), same arguments:
+    LeRobot's rendered and validated card, unchanged for any config but an `ADVLAConfig`, which gets ADVLA's sections
+    and metadata added; the extended card is validated again (`ModelCard.validate`, a Hub POST)."""
+    from huggingface_hub import ModelCard
 
-    Metadata: license (apache-2.0 by default), library_name=lerobot, pipeline_tag=robotics, tags (+ robotics,
-    lerobot, advla, vision-language-action), datasets, and base_model (`base_model_id`).
-    """
-    from huggingface_hub import ModelCard, ModelCardData
-
-    card_data = ModelCardData(
-        license=license or "apache-2.0",
-        library_name="lerobot",
-        pipeline_tag="robotics",
-        tags=sorted(set(tags or []) | {"robotics", "lerobot", "advla", "vision-language-action"}),
-        model_name="advla",
-        datasets=dataset_repo_id,
-        base_model=base_model_id(config),
-    )
-    context = card_context(config, dataset_repo_id, cfg=cfg, dataset_meta=dataset_meta)
-    return ModelCard.from_template(card_data, template_str=MODEL_CARD_TEMPLATE, **context)
+    lerobot_generate = _LEROBOT_GENERATE_MODEL_CARD or _train_utils().generate_model_card
+    lerobot_card = lerobot_generate(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+    if not isinstance(model_cfg, ADVLAConfig):
+        return lerobot_card
+    data = lerobot_card.data
+    data.tags = sorted(set(data.tags or []) | {"advla", "vision-language-action"})
+    if not data.base_model:
+        data.base_model = base_model_id(model_cfg)
+    context = card_context(model_cfg, cfg, dataset_meta)
+    text = _insert_before(lerobot_card.text, HEAD_ANCHORS, _render(ADVLA_HEAD_TEMPLATE, context))
+    text = _insert_before(text, BODY_ANCHORS, _render(ADVLA_BODY_TEMPLATE, context))
+    card = ModelCard(f"---\n{data.to_yaml()}\n---\n{text}")
+    card.validate()
+    return card
 
 
-MODEL_CARD_TEMPLATE = """---
-{{ card_data }}
----
+def _render(template: str, context: dict[str, Any]) -> str:
+    import jinja2
 
-# ADVLA (Action Draft and Verify){% if policy_repo_id %}: `{{ policy_repo_id }}`{% endif %}
+    return jinja2.Template(template, keep_trailing_newline=True).render(**context)
+
+
+def _insert_before(text: str, anchors: tuple[str, ...], block: str) -> str:
+    """`block` before the first of `anchors` found in `text` (LeRobot's section markers), else at the end."""
+    for anchor in anchors:
+        at = text.find(anchor)
+        if at >= 0:
+            return f"{text[:at]}\n{block}{text[at:]}"
+    return f"{text.rstrip()}\n\n{block}"
+
+
+# LeRobot 0.7's template: "---" rules separate its intro, "## Model Details" ... and "## How to Get Started ...".
+HEAD_ANCHORS = ("\n---\n\n## Model Details", "\n## Model Details")
+BODY_ANCHORS = ("\n---\n\n## How to Get Started", "\n## How to Get Started", "\n---\n\n## Evaluation")
+
+_LEROBOT_GENERATE_MODEL_CARD = None  # LeRobot's function, kept by install()
+
+
+def _train_utils():
+    import lerobot.common.train_utils as train_utils
+
+    return train_utils
+
+
+def install() -> None:
+    """Make `lerobot.common.train_utils.generate_model_card` render ADVLA's card for ADVLA configs (idempotent)."""
+    global _LEROBOT_GENERATE_MODEL_CARD
+    train_utils = _train_utils()
+    if getattr(train_utils.generate_model_card, "_advla_wraps", None) is not None:
+        _LEROBOT_GENERATE_MODEL_CARD = train_utils.generate_model_card._advla_wraps
+        return
+    _LEROBOT_GENERATE_MODEL_CARD = train_utils.generate_model_card
+    generate_model_card._advla_wraps = _LEROBOT_GENERATE_MODEL_CARD
+    train_utils.generate_model_card = generate_model_card
+
+
+def uninstall() -> None:
+    """Put LeRobot's own `generate_model_card` back (tests; a no-op when not installed)."""
+    train_utils = _train_utils()
+    original = getattr(train_utils.generate_model_card, "_advla_wraps", None)
+    if original is not None:
+        train_utils.generate_model_card = original
+
+
+ADVLA_HEAD_TEMPLATE = """\
+## ADVLA (Action Draft and Verify)
 
 [ADVLA]({{ paper_url }}) is a vision-language-action policy built on one VLM. A flow-matching action expert,
 conditioned on the VLM's final hidden states, **drafts** M candidate action chunks in a few Euler steps; each
 draft is written as *Textual FAST* text (quantized DCT coefficients as numbers) and the **same VLM verifies**
 all drafts in one batched pass over the cached prompt. The draft with the lowest perplexity is executed.
 
-This checkpoint was trained with [LeRobot](https://github.com/huggingface/lerobot) and the `{{ plugin_dist }}`
-plugin (version {{ plugin_version }}).
+### Install the plugin
 
-## Install
-
-ADVLA is a LeRobot policy plugin: install it wherever this policy is loaded (`--policy.type=advla` and
-`--policy.path=...` only resolve when it is installed).
+ADVLA is a LeRobot policy plugin (`{{ plugin_dist }}` {{ plugin_version }}): install it wherever this policy is
+loaded (`--policy.type=advla` and `--policy.path=...` only resolve when it is installed).
 
 ```bash
 pip install {{ plugin_dist }}            # pin this checkpoint's version: pip install {{ plugin_dist }}=={{ plugin_version }}
@@ -304,18 +377,19 @@ This checkpoint is a PEFT (LoRA) adapter: also `pip install "{{ plugin_dist }}[p
 the base policy named in `adapter_config.json` (`base_model_name_or_path`), which must be reachable where it is
 loaded (a Hub repo id, or the same local path).
 {% endif %}
-## Model details
+"""
+
+ADVLA_BODY_TEMPLATE = """\
+## ADVLA details
 
 - **Base VLM:** {{ base_vlm.description }}
 - **Action chunk:** {{ chunk_size }} steps predicted, {{ n_action_steps }} executed per query
 - **Training loss:** L = L_AR + {{ fm_loss_weight }} * L_FM{% if mdm_loss_weight is not none %} + {{ mdm_loss_weight }} * L_MDM{% endif %}{% if head_loss_weight is not none %} + {{ head_loss_weight }} * L_head (learned verification head){% endif %} (one VLM forward)
 - **Drafter:** {{ drafter }}
-- **Precision:** `{{ dtype }}`
-{% if robot_type %}- **Robot type:** `{{ robot_type }}`
-{% endif %}{% if cameras %}- **Cameras:** {% for camera in cameras %}`{{ camera }}`{% if not loop.last %}, {% endif %}{% endfor %}
-{% endif %}{% if default_task %}- **Default task** (used when the env gives none): "{{ default_task }}"
+- **VLM parameter dtype:** `{{ dtype }}`{% if mixed_precision and mixed_precision != "no" %}, trained with `--accelerator.mixed_precision={{ mixed_precision }}`{% endif %}
+{% if default_task %}- **Default task** (used when the env gives none): "{{ default_task }}"
 {% endif %}
-## Draft and verify settings
+### Draft and verify settings
 
 These are inference-time settings: override any of them at evaluation, e.g. `--policy.num_drafts=16` or
 `--policy.inference_mode=diffusion` (one unverified draft) or `--policy.inference_mode=ar` (decode the action text).
@@ -324,36 +398,6 @@ These are inference-time settings: override any of them at evaluation, e.g. `--p
 | --- | --- |
 {% for name, value in draft_verify.items() %}| `{{ name }}` | `{{ value }}` |
 {% endfor %}
-{% if input_features or output_features %}
-## Inputs & outputs
-{% if input_features %}
-| Input | Type | Shape |
-| --- | --- | --- |
-{% for name, feature in input_features.items() %}| `{{ name }}` | {{ feature.type.value }} | `{{ feature.shape }}` |
-{% endfor %}{% endif %}{% if output_features %}
-| Output | Type | Shape |
-| --- | --- | --- |
-{% for name, feature in output_features.items() %}| `{{ name }}` | {{ feature.type.value }} | `{{ feature.shape }}` |
-{% endfor %}{% endif %}{% endif %}
-{% if dataset %}
-## Training data
-
-- **Dataset:** [{{ dataset.repo_id }}](https://huggingface.co/datasets/{{ dataset.repo_id }}), {{ dataset.episodes }} episodes, {{ dataset.frames }} frames at {{ dataset.fps }} FPS
-{% if dataset.tasks %}- **Tasks:** {% for task in dataset.tasks %}"{{ task }}"{% if not loop.last %}, {% endif %}{% endfor %}
-{% endif %}{% endif %}
-{% if training %}
-## Training configuration
-
-| Setting | Value |
-| --- | --- |
-| Steps | {{ training.steps }} |
-| Batch size (per process) | {{ training.batch_size }} |
-{% if training.optimizer %}| Optimizer | {{ training.optimizer }} |
-{% endif %}{% if training.lr %}| Learning rate | {{ training.lr }} |
-{% endif %}{% if training.seed is not none %}| Seed | {{ training.seed }} |
-{% endif %}| LeRobot version | {{ training.lerobot_version }} |
-| Plugin version | {{ plugin_version }} |
-{% endif %}
 ## Train
 
 The command that produced this checkpoint (the full config is `train_config.json` in this repo):
@@ -371,26 +415,10 @@ The command that produced this checkpoint (the full config is `train_config.json
 ## Run on a robot
 
 ```bash
-lerobot-rollout \\
-  --strategy.type=base \\
-  --robot.type={{ robot_type | default("<your_robot_type>", true) }} \\
-  --policy.path={{ policy_repo_id | default("<user>/<policy_repo>", true) }} \\
-  --task="{% if dataset and dataset.tasks %}{{ dataset.tasks[0] }}{% else %}<your task>{% endif %}" \\
-  --duration=60
+{{ rollout_command }}
 ```
 
 After each chunk, `policy.last_diagnostics` holds the per-draft perplexities, the chosen draft and the margin.
+If you use this policy, cite ADVLA (Zhao et al., 2026, [arXiv:2603.18091]({{ paper_url }})) and LeRobot (below).
 
-## Citation
-
-If you use this policy, cite ADVLA (Zhao et al., 2026, [arXiv:2603.18091]({{ paper_url }})) and LeRobot:
-
-```bibtex
-@misc{cadene2024lerobot,
-    author = {Cadene, Remi and Alibert, Simon and Soare, Alexander and Gallouedec, Quentin and Zouitine, Adil and Palma, Steven and Kooijmans, Pepijn and Aractingi, Michel and Shukor, Mustafa and Aubakirova, Dana and Russi, Martino and Capuano, Francesco and Pascal, Caroline and Choghari, Jade and Moss, Jess and Wolf, Thomas},
-    title = {LeRobot: State-of-the-art Machine Learning for Real-World Robotics in Pytorch},
-    howpublished = "\\url{https://github.com/huggingface/lerobot}",
-    year = {2024}
-}
-```
 """

@@ -1,13 +1,14 @@
 """`lerobot-train ... --policy.push_to_hub=true --policy.repo_id=<user>/<name>` with only the network replaced.
 
-The real CLI runs as a subprocess; a launcher replaces the two `huggingface_hub.HfApi` methods that talk to the
-Hub during a push, and nothing else:
+The real CLI runs as a subprocess; a launcher replaces the three `huggingface_hub` methods that talk to the Hub
+during a LeRobot 0.7 push (`common.train_utils.publish_trained_model`), and nothing else:
   * `HfApi.create_repo` (network: creates the repo) -> returns the repo URL;
-  * `HfApi.upload_folder` (network: the one upload commit) -> copies the files it would upload, filtered by the
-    same allow/ignore patterns as the real call (`huggingface_hub.utils.filter_repo_objects`), into a capture dir.
-LeRobot pushes three folders to the repo (policy + card + train config, preprocessor, postprocessor). Merged,
-they form the repo as the Hub would hold it; that folder is then loaded back by `lerobot-eval --policy.path`.
-`HF_HUB_OFFLINE=1` stays set, so any other Hub call fails the run.
+  * `HfApi.upload_folder` (network: one upload commit) -> copies the files it would upload, filtered by the
+    same allow/ignore patterns as the real call (`huggingface_hub.utils.filter_repo_objects`), into a capture dir;
+  * `ModelCard.validate` (network: POSTs the card to huggingface.co/api/validate-yaml) -> records the card text.
+LeRobot pushes four folders to the repo (policy, preprocessor, postprocessor, then the model card + train config).
+Merged, they form the repo as the Hub would hold it; that folder is then loaded back by `lerobot-eval
+--policy.path` and `ADVLAPolicy.from_pretrained`. `HF_HUB_OFFLINE=1` stays set, so any other Hub call fails the run.
 """
 
 from __future__ import annotations
@@ -35,11 +36,12 @@ SMALL = [
 ]
 
 CAPTURE_LAUNCHER = '''
-"""lerobot-train with HfApi.create_repo / HfApi.upload_folder (the network calls of a push) captured to disk."""
+"""lerobot-train with HfApi.create_repo / HfApi.upload_folder / ModelCard.validate (the network calls of a push)
+captured to disk."""
 import json, os, shutil, sys
 from pathlib import Path
 
-from huggingface_hub import HfApi
+from huggingface_hub import HfApi, ModelCard
 from huggingface_hub.hf_api import CommitInfo, RepoUrl
 from huggingface_hub.utils import filter_repo_objects
 
@@ -72,8 +74,15 @@ def upload_folder(self, *, repo_id, folder_path, path_in_repo=None, commit_messa
                       commit_message=commit_message or "", commit_description="", oid=f"{index:040d}")
 
 
+def validate(self, repo_type=None):
+    index = sum(1 for _ in CAPTURE.glob("validated_*.md"))
+    (CAPTURE / f"validated_{index}.md").write_text(str(self))
+    _log({"call": "validate", "file": f"validated_{index}.md"})
+
+
 HfApi.create_repo = create_repo
 HfApi.upload_folder = upload_folder
+ModelCard.validate = validate
 
 from lerobot.scripts.lerobot_train import main
 
@@ -125,7 +134,7 @@ def pushed(tmp_path_factory):
     finally:
         os.environ.pop("ADVLA_HUB_CAPTURE", None)
     calls = [json.loads(line) for line in (capture / "calls.jsonl").read_text().splitlines()]
-    repo = root / "repo"  # the Hub repo after the three commits
+    repo = root / "repo"  # the Hub repo after the four commits
     for call in calls:
         if call["call"] == "upload_folder":
             shutil.copytree(capture / call["dir"], repo, dirs_exist_ok=True)
@@ -133,15 +142,16 @@ def pushed(tmp_path_factory):
     return {"root": root, "dataset": dataset, "calls": calls, "repo": repo, "ckpt": ckpt}
 
 
-def test_push_uploads_policy_card_train_config_and_both_processors(pushed):
-    calls = pushed["calls"]
-    assert [c["call"] for c in calls] == ["create_repo", "upload_folder"] * 3, calls
+def test_push_uploads_policy_both_processors_then_card_and_train_config(pushed):
+    """LeRobot 0.7's publish_trained_model: four commits to one repo, the card last (in the bundle commit)."""
+    calls = [c for c in pushed["calls"] if c["call"] != "validate"]
+    assert [c["call"] for c in calls] == ["create_repo", "upload_folder"] * 4, calls
     assert {c["repo_id"] for c in calls} == {REPO_ID}
-    policy, pre, post = (c for c in calls if c["call"] == "upload_folder")
-    assert policy["repo_type"] == "model"
-    assert sorted(policy["files"]) == ["README.md", "config.json", "model.safetensors", "train_config.json"]
+    policy, pre, post, bundle = (c for c in calls if c["call"] == "upload_folder")
+    assert {"config.json", "model.safetensors"} <= set(policy["files"]) and "README.md" not in policy["files"]
     assert sorted(pre["files"]) == ["policy_preprocessor.json", state_file(pre["files"], "normalizer")]
     assert sorted(post["files"]) == ["policy_postprocessor.json", state_file(post["files"], "unnormalizer")]
+    assert sorted(bundle["files"]) == ["README.md", "train_config.json"]
 
 
 def test_uploaded_files_equal_the_final_checkpoint_and_carry_the_dataset_stats(pushed):
@@ -169,17 +179,41 @@ def test_uploaded_files_equal_the_final_checkpoint_and_carry_the_dataset_stats(p
                                np.asarray(stats["observation.state"]["q99"]))
 
 
+# LeRobot 0.7's own card sections (lerobot/templates/lerobot_modelcard_template.md), in its order.
+LEROBOT_SECTIONS = ("# Model Card for advla", "## Model Details", "## Inputs & Outputs", "## Training Dataset",
+                    "## Training Configuration", "## How to Get Started with the Model", "## Citation")
+
+
+def test_uploaded_card_is_lerobots_card_with_advlas_sections(pushed):
+    """Bug (LeRobot 0.7): the card is rendered by `train_utils.generate_model_card`, which no longer calls the
+    policy's hook, so the plugin's install line, base VLM, loss, modes and commands were dropped from the push."""
+    text = (pushed["repo"] / "README.md").read_text()
+    at = {heading: text.find(f"\n{heading}\n") for heading in LEROBOT_SECTIONS[1:]}
+    assert text.split("---\n", 2)[2].lstrip().startswith(LEROBOT_SECTIONS[0])
+    assert all(i >= 0 for i in at.values()) and list(at.values()) == sorted(at.values()), at  # LeRobot's, in order
+    assert "| Training steps | 2 |" in text and "**Repository:** [local/pusht_tiny]" in text  # LeRobot's context
+    advla = {h: text.find(f"\n{h}\n") for h in ("## ADVLA (Action Draft and Verify)", "### Install the plugin",
+                                                 "## ADVLA details", "### Draft and verify settings", "## Train",
+                                                 "## Evaluate", "## Run on a robot")}
+    assert all(i >= 0 for i in advla.values()), advla
+    # the plugin's install line before any command; ADVLA's commands before LeRobot's generic "Get Started" ones
+    assert advla["### Install the plugin"] < at["## Model Details"]
+    assert at["## Training Configuration"] < advla["## ADVLA details"] < at["## How to Get Started with the Model"]
+    assert "pip install lerobot_policy_advla" in text
+    assert "**Training loss:** L = L_AR + 1.0 * L_FM (one VLM forward)" in text
+    assert "built-in `tiny` backbone" in text
+
+
 def test_model_card_says_install_base_vlm_settings_and_commands(pushed):
     from huggingface_hub import ModelCard
 
     text = (pushed["repo"] / "README.md").read_text()
     card = ModelCard(text)  # parses the YAML header locally
     meta = card.data.to_dict()
-    assert meta["library_name"] == "lerobot" and meta["pipeline_tag"] == "robotics"
+    assert meta["library_name"] == "lerobot" and meta["pipeline_tag"] == "robotics" and meta["model_name"] == "advla"
     assert meta["datasets"] == "local/pusht_tiny"
-    assert "advla" in meta["tags"] and "base_model" not in meta  # `tiny` is not a Hub model
-    assert "pip install lerobot_policy_advla" in text
-    assert "built-in `tiny` backbone" in text
+    assert {"advla", "lerobot", "robotics", "vision-language-action"} <= set(meta["tags"])
+    assert "base_model" not in meta  # `tiny` is not a Hub model
     for row in ("| `inference_mode` | `adv` |", "| `num_drafts` | `2` |", "| `num_steps` | `4` |",
                 "| `selection` | `argmin` |", "| `action_codec` | `textual_fast` |"):
         assert row in text, row
@@ -190,7 +224,18 @@ def test_model_card_says_install_base_vlm_settings_and_commands(pushed):
         assert arg in train, arg
     evaluate = _code_block_after(text, "## Evaluate")
     assert f"--policy.path={REPO_ID}" in evaluate and evaluate.startswith("lerobot-eval")
-    assert f"--policy.path={REPO_ID}" in _code_block_after(text, "## Run on a robot")
+    rollout = _code_block_after(text, "## Run on a robot")
+    assert rollout.startswith("lerobot-rollout") and f"--policy.path={REPO_ID}" in rollout
+    assert "--policy.inference_mode=adv" in rollout and f"--task='{TASK}'" in rollout
+
+
+def test_the_uploaded_card_is_the_one_validated(pushed):
+    """Both validation POSTs ran (LeRobot's card, then the extended one) and the second is the README uploaded."""
+    validated = [c["file"] for c in pushed["calls"] if c["call"] == "validate"]
+    assert len(validated) == 2, pushed["calls"]
+    card = (pushed["root"] / "capture" / validated[-1]).read_text()
+    assert card == (pushed["repo"] / "README.md").read_text()
+    assert "## ADVLA details" not in (pushed["root"] / "capture" / validated[0]).read_text()  # LeRobot's own
 
 
 def test_card_train_command_parses_back_to_the_trained_config(pushed, tmp_path):
@@ -207,7 +252,8 @@ def test_card_train_command_parses_back_to_the_trained_config(pushed, tmp_path):
     (tmp_path / "empty.json").write_text("{}")
     parsed = TrainPipelineConfig.from_pretrained(str(tmp_path / "empty.json"), cli_args=args)
     trained = json.loads((pushed["repo"] / "train_config.json").read_text())
-    ignore = {"input_features", "output_features", "pretrained_path", "type"}  # features: from the dataset
+    # features: from the dataset; trust_remote_code: a per-load flag LeRobot does not save
+    ignore = {"input_features", "output_features", "pretrained_path", "type", "trust_remote_code"}
     assert parsed.policy.type == "advla"
     got = draccus.encode(parsed.policy)
     assert {k: v for k, v in got.items() if k not in ignore} == {
@@ -215,36 +261,73 @@ def test_card_train_command_parses_back_to_the_trained_config(pushed, tmp_path):
     assert (parsed.steps, parsed.batch_size, parsed.seed) == (trained["steps"], trained["batch_size"], trained["seed"])
 
 
-def test_card_renders_offline_with_a_hub_backbone_and_names_it_base_model(monkeypatch):
-    """No Hub lookup at all: every socket connection fails while the card is built."""
-    from lerobot.configs import FeatureType, PolicyFeature
+def _record_validate(monkeypatch) -> list[str]:
+    """ModelCard.validate (the Hub POST) replaced by a recorder; every other socket connection fails."""
+    from huggingface_hub import ModelCard
 
-    from lerobot_policy_advla import ADVLAConfig
-    from lerobot_policy_advla.hub import generate_model_card
+    validated: list[str] = []
 
     def no_network(*args, **kwargs):
         raise AssertionError(f"network access while rendering the model card: {args}")
 
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: validated.append(str(self)))
     monkeypatch.setattr(socket.socket, "connect", no_network)
     monkeypatch.setattr(socket, "create_connection", no_network)
+    return validated
+
+
+def test_card_with_a_hub_backbone_names_it_base_model_and_bf16_settings(monkeypatch):
+    """Through LeRobot's own entry point (`train_utils.generate_model_card`), with the network intercepted."""
+    import lerobot.common.train_utils as train_utils
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_policy_advla import ADVLAConfig
+
+    validated = _record_validate(monkeypatch)
     config = ADVLAConfig(
         device="cpu", vlm_model_name="HuggingFaceTB/SmolVLM2-500M-Video-Instruct", load_vlm_weights=True,
-        dtype="bfloat16", num_drafts=16, selection="kth", selection_k=3, repo_id="someone/advla_libero",
+        dtype=torch.bfloat16, num_drafts=16, selection="kth", selection_k=3, repo_id="someone/advla_libero",
+        tags=["libero"],
         input_features={"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256))},
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
     )
-    card = generate_model_card(config, "HuggingFaceVLA/libero", tags=["libero"])
+    cfg = TrainPipelineConfig(dataset=DatasetConfig(repo_id="HuggingFaceVLA/libero"), policy=config, steps=30000)
+    cfg.accelerator.mixed_precision = "bf16"
+    card = train_utils.generate_model_card(config, cfg=cfg)
     text = str(card)
+    assert validated == [validated[0], text] and "## ADVLA details" not in validated[0]
     assert card.data.base_model == "HuggingFaceTB/SmolVLM2-500M-Video-Instruct"
+    assert card.data.datasets == "HuggingFaceVLA/libero"
     assert set(card.data.tags) >= {"libero", "advla", "lerobot", "robotics"}
     assert "[HuggingFaceTB/SmolVLM2-500M-Video-Instruct](https://huggingface.co/HuggingFaceTB/SmolVLM2-500M-Video" \
            "-Instruct), pretrained weights" in text
+    assert "- **VLM parameter dtype:** `bfloat16`, trained with `--accelerator.mixed_precision=bf16`" in text
     assert "| `num_drafts` | `16` |" in text and "| `selection_k` | `3` |" in text
     assert "| `verify_score` | `mean` |" in text and "| `adaptive_drafts` | `0` |" in text
     train = _code_block_after(text, "## Train")
     assert "--policy.vlm_model_name=HuggingFaceTB/SmolVLM2-500M-Video-Instruct" in train
-    assert "--policy.dtype=bfloat16" in train and "--policy.tiny_" not in train  # tiny sizes are irrelevant here
+    assert "--policy.dtype=bfloat16" in train and "--accelerator.mixed_precision=bf16" in train
+    assert "--steps=30000" in train and "--policy.tiny_" not in train  # tiny sizes are irrelevant here
     assert "--policy.path=someone/advla_libero" in _code_block_after(text, "## Evaluate")
+
+
+def test_other_policies_get_lerobots_card_unchanged(monkeypatch):
+    """The hook is narrow: a non-ADVLA config gets exactly LeRobot's card, and installing twice wraps once."""
+    import lerobot.common.train_utils as train_utils
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    from lerobot_policy_advla import hub
+
+    _record_validate(monkeypatch)
+    hub.install()
+    hub.install()
+    original = train_utils.generate_model_card._advla_wraps
+    assert not hasattr(original, "_advla_wraps")  # one layer of wrapping, LeRobot's function below it
+    config = ACTConfig(device="cpu", repo_id="someone/act_x")
+    assert str(train_utils.generate_model_card(config)) == str(original(config))
+    assert "ADVLA" not in str(original(config))
 
 
 def test_pushed_folder_loads_back_with_policy_path_in_lerobot_eval(pushed, tmp_path):
@@ -256,6 +339,21 @@ def test_pushed_folder_loads_back_with_policy_path_in_lerobot_eval(pushed, tmp_p
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
     assert np.isfinite(info["overall"]["avg_sum_reward"])
+
+
+def test_pushed_folder_loads_with_from_pretrained_and_its_processors(pushed):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_advla import ADVLAPolicy
+
+    policy = ADVLAPolicy.from_pretrained(str(pushed["repo"]))
+    local = load_file(str(pushed["ckpt"] / "model.safetensors"))
+    state = policy.state_dict()
+    assert all(torch.equal(state[k].cpu(), v) for k, v in local.items())
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(pushed["repo"]))
+    assert "NormalizerProcessorStep" in [type(s).__name__ for s in pre.steps]
+    assert "UnnormalizerProcessorStep" in [type(s).__name__ for s in post.steps]
+    assert policy.config.repo_id == REPO_ID and policy.config.default_task == TASK
 
 
 def state_file(files: list[str], step: str) -> str:
