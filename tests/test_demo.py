@@ -2,7 +2,7 @@
 
 The verifier statistics of the report are checked on their own first, fast, on hand-made drafts. The end-to-end
 run is slow (a few minutes on 2 cores: recording, 150 training steps, two evaluations whose episodes are capped at 100
-steps through `--env.type=advla_metaworld`), but it is the one test that shows the whole method through LeRobot's
+steps through `--eval.max_episode_steps`), but it is the one test that shows the whole method through LeRobot's
 own tools, so CI runs it.
 """
 
@@ -110,7 +110,8 @@ def test_quick_demo_writes_a_complete_report(tmp_path):
         assert name in report["commands"]
     assert "lerobot-train" in report["commands"]["train"] and "lerobot-eval" in report["commands"]["eval_adv"]
     cap = report["plan"]["eval_episode_length"]
-    assert f"--env.episode_length={cap}" in report["commands"]["eval_adv"] and cap < 500
+    assert f"--eval.max_episode_steps={cap}" in report["commands"]["eval_adv"] and cap < 500
+    assert "--env.type=metaworld" in report["commands"]["eval_adv"]
     md = (out / "report.md").read_text()
     assert "| adv |" in md and "| diffusion |" in md and "report.png" in md and "chosen - random" in md
     assert f"after {cap} steps" in md  # the report says which episode cap its success rates were taken with

@@ -41,7 +41,7 @@ class DemoPlan:
     batch_size: int = 8
     num_workers: int = 0  # on 2 cores a loader process slows the update more than it hides (0.37 vs 0.5 s/step)
     eval_episodes: int = 5
-    eval_episode_length: int = 300  # `--env.episode_length` of advla_metaworld (LeRobot's MetaWorld: always 500)
+    eval_episode_length: int = 300  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500)
     chunk_size: int = 20
     n_action_steps: int = 10
     num_drafts: int = 8
@@ -122,9 +122,9 @@ def eval_command(plan: DemoPlan, checkpoint: Path, mode: str, out: Path) -> list
         f"--policy.path={checkpoint}",
         f"--policy.inference_mode={mode}",
         "--policy.device=cpu",
-        "--env.type=advla_metaworld",  # LeRobot's MetaWorld env with the episode cap honoured
+        "--env.type=metaworld",
         f"--env.task={plan.task}",
-        f"--env.episode_length={plan.eval_episode_length}",
+        f"--eval.max_episode_steps={plan.eval_episode_length}",  # episodes end at success or after this many steps
         f"--eval.n_episodes={plan.eval_episodes}",
         "--eval.batch_size=1",
         f"--seed={plan.seed}",

@@ -80,8 +80,8 @@ def _markdown(result: dict, plot_name: str) -> str:
         *[f"| {m} | {e['pc_success']:.0f}% | {e['n_episodes']} | {e['eval_s']:.0f} |" for m, e in ev.items()],
         "",
         f"Episodes end at success or after {plan.get('eval_episode_length', 500)} steps "
-        "(`--env.type=advla_metaworld`; LeRobot's own MetaWorld env always allows 500, so a policy that succeeds "
-        "later than the cap counts as a failure here). Seeds start at the eval seed, disjoint from the recorded ones.",
+        "(`--eval.max_episode_steps`; MetaWorld's own limit is 500, so a policy that succeeds later than the cap "
+        "counts as a failure here). Seeds start at the eval seed, disjoint from the recorded ones.",
         "",
         f"Verifier on {s['frames']} held-out frames, M={s['num_drafts']} drafts each (MSE in normalized action "
         "units). Random = the expected error of a uniformly random draft: the mean over the frame's M drafts. "
@@ -191,7 +191,7 @@ def readme_table(result: dict) -> str:
                   f"episodes 0-{train_eps - 1}",
          f"loss {loss(first)} at step {first['step']} -> {loss(last)}, AR token accuracy {first['ar_token_acc']:.2f} "
          f"-> {last['ar_token_acc']:.2f}; {_minutes(t['train_s'])}, {per_step:.2f} s/step"),
-        ("eval", f"`lerobot-eval --env.type=advla_metaworld --env.episode_length={plan['eval_episode_length']}`, "
+        ("eval", f"`lerobot-eval --env.type=metaworld --eval.max_episode_steps={plan['eval_episode_length']}`, "
                  f"{plan['eval_episodes']} seeds from {plan['seed']}, same weights",
          f"{evals}; " + " and ".join(f"{t[f'eval_{m}_s']:.0f} s" for m in ev)),
         ("verifier, held out", f"{s['frames']} frames of the untrained episodes {train_eps}-{plan['episodes'] - 1}, "
