@@ -30,7 +30,7 @@ from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 
 from .checkpoint_checks import SIGNATURE_KEY, processor_signature
-from .configuration_advla import ADVLAConfig
+from .configuration_advla import TINY_BACKBONE, ADVLAConfig
 from .relative_actions import make_relative_action_steps
 from .envs import FeatureMismatchError, rename_map_hint
 
@@ -190,19 +190,28 @@ class ADVLAPromptProcessorStep(ProcessorStep):
         return features
 
 
+TOKENIZER_ARTIFACT = "advla_tokenizer"  # the tokenizer's folder inside a checkpoint (`save_artifacts`)
+
+
 @ProcessorStepRegistry.register(name="advla_tokenizer_processor")
 @dataclass
 class ADVLATokenizerProcessorStep(ProcessorStep):
     """Tokenizes `advla_prompt` with the backbone's tokenizer into left-padded ids and a bool mask.
 
-    The tokenizer is rebuilt from `vlm_model_name` on load (``tiny`` is built in code, others come from
-    AutoTokenizer), so the step survives save/reload without the tokenizer object being serialized. The family's
-    `backbone.PromptFraming` is applied here (Gemma / PaliGemma: BOS before the prompt); image start/end tokens
-    are the backbone's (`embed_images`), since the images' embeddings go straight into the sequence.
+    Where the tokenizer comes from: `tokenizer_dir` when set (the `advla_tokenizer/` folder a saved pipeline
+    ships, LeRobot's `save_artifacts`: `save_pretrained` writes the tokenizer there and the loader points this
+    field at it), else `vlm_model_name` (``tiny`` is built in code and is not shipped; a Hub id or folder goes
+    through AutoTokenizer). A checkpoint saved this way tokenizes without the original VLM folder or Hub id.
+    The family's `backbone.PromptFraming` is applied here (Gemma / PaliGemma: BOS before the prompt) and saved
+    with the step as `prepend_bos` (None, in pipelines saved before the field existed: read from the family of
+    `vlm_model_name`); image start/end tokens are the backbone's (`embed_images`), since the images' embeddings
+    go straight into the sequence.
     """
 
     vlm_model_name: str = "tiny"
     max_length: int = 160
+    tokenizer_dir: str | None = None
+    prepend_bos: bool | None = None
     _tokenizer: Any = field(default=None, init=False, repr=False)
     _framing: Any = field(default=None, init=False, repr=False)
 
@@ -211,15 +220,16 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
         if self._tokenizer is None:
             from .backbone import build_tokenizer
 
-            self._tokenizer = build_tokenizer(self.vlm_model_name)
+            self._tokenizer = build_tokenizer(self.tokenizer_dir or self.vlm_model_name)
         return self._tokenizer
 
     @property
     def framing(self):
         if self._framing is None:
-            from .backbone import prompt_framing
+            from .backbone import PromptFraming, prompt_framing
 
-            self._framing = prompt_framing(self.vlm_model_name)
+            self._framing = (prompt_framing(self.vlm_model_name) if self.prepend_bos is None
+                             else PromptFraming(bos=self.prepend_bos))
         return self._framing
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
@@ -247,7 +257,17 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
         return transition
 
     def get_config(self) -> dict[str, Any]:
-        return {"vlm_model_name": self.vlm_model_name, "max_length": self.max_length}
+        return {"vlm_model_name": self.vlm_model_name, "max_length": self.max_length,
+                "tokenizer_dir": self.tokenizer_dir, "prepend_bos": self.framing.bos}
+
+    def save_artifacts(self, save_directory) -> dict[str, str]:
+        """Ship the tokenizer in the checkpoint (`advla_tokenizer/`), except the code-built ``tiny`` one."""
+        if self.vlm_model_name == TINY_BACKBONE and self.tokenizer_dir is None:
+            return {}
+        from pathlib import Path
+
+        self.tokenizer.save_pretrained(Path(save_directory) / TOKENIZER_ARTIFACT)
+        return {"tokenizer_dir": TOKENIZER_ARTIFACT}
 
     def transform_features(self, features):
         obs = features[PipelineFeatureType.OBSERVATION]
@@ -331,3 +351,47 @@ def make_advla_pre_post_processors(
     ]
     output_steps: list[ProcessorStep] = [steps.unnormalize, to_absolute, steps.to_cpu]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)
+
+
+# Prompt settings of the active config that a saved pipeline is rebuilt with (step registry name -> config
+# field per step field). Only what changes the text or its cap, never what the weights were trained against
+# (state_bins, the cameras, the backbone: the input check's signature refuses those).
+PROMPT_OVERRIDES = {
+    "advla_prompt_processor": {"default_task": "default_task"},
+    "advla_tokenizer_processor": {"max_length": "tokenizer_max_length"},
+}
+
+
+def make_advla_pre_post_processors_from_pretrained(
+    config: ADVLAConfig,
+    pretrained_path,
+    *,
+    dataset_stats: dict | None = None,
+    dataset_meta=None,
+    preprocessor_overrides: dict[str, Any] | None = None,
+    postprocessor_overrides: dict[str, Any] | None = None,
+    **load_options: Any,
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+    """LeRobot's hook for loading a checkpoint's processors (`make_pre_post_processors(..., pretrained_path=)`).
+
+    The saved pipelines are loaded with the active config's prompt settings over the saved ones
+    (`PROMPT_OVERRIDES`: `--policy.default_task`, `--policy.tokenizer_max_length` on a checkpoint reach the
+    prompt), and with stats handed in as normalizer overrides (fine-tuning on a new dataset:
+    `lerobot-train --policy.path=`) passed through `widen_degenerate_quantiles` as a fresh pipeline's are.
+    Explicit overrides win over the config's values. `dataset_stats` / `dataset_meta` are not used: a saved
+    pipeline takes new stats only as normalizer overrides, as LeRobot's own loader does.
+    """
+    from copy import deepcopy
+
+    from lerobot.processor.factory import load_pretrained_policy_processors
+
+    pre = deepcopy(preprocessor_overrides or {})
+    post = deepcopy(postprocessor_overrides or {})
+    for step, fields in PROMPT_OVERRIDES.items():
+        pre[step] = {name: getattr(config, attr) for name, attr in fields.items()} | pre.get(step, {})
+    for overrides, step in ((pre, "normalizer_processor"), (post, "unnormalizer_processor")):
+        if overrides.get(step, {}).get("stats") is not None:
+            overrides[step] = {**overrides[step], "stats": widen_degenerate_quantiles(overrides[step]["stats"], config)}
+    load_options.setdefault("trust_remote_code", getattr(config, "trust_remote_code", False))
+    return load_pretrained_policy_processors(pretrained_path, preprocessor_overrides=pre,
+                                             postprocessor_overrides=post, **load_options)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 from helpers import tiny_config
 from lerobot.configs.policies import PreTrainedConfig
 
@@ -30,7 +31,8 @@ def test_contract_defaults():
         ("expert_lr_scale", 0.0, "`expert_lr_scale` must be > 0"),
         ("expert_lr_scale", float("inf"), "`expert_lr_scale` must be > 0"),
         ("n_action_steps", 99, "`n_action_steps` must be <= `chunk_size`"),
-        ("dtype", "float16", "`dtype` must be one of"),
+        ("dtype", torch.float16, "`dtype` must be one of"),  # a torch.dtype the VLM does not take
+        ("dtype", "bfloat16", "config.dtype must be a torch.dtype"),  # LeRobot's base check: Python takes no string
         ("action_codec", "fast_bpe", "`action_codec` must be one of"),
         ("vlm_model_name", "", "`vlm_model_name` must be"),
     ],

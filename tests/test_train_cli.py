@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from helpers import CAMERAS, TINY_TRAIN_STEPS, tiny_train_args
+from helpers import CAMERAS, TINY_TRAIN_STEPS, cli, raw_batch, run_cli, tiny_train_args
 from safetensors.torch import load_file
 
 TRAIN_STEPS = TINY_TRAIN_STEPS
@@ -85,6 +85,39 @@ def test_processors_reload_with_script_overrides_and_drive_the_policy(trained):
     action = post(policy.select_action(pre(obs)))
     assert action.shape == (1, 4) and torch.isfinite(action).all()
     assert policy.last_diagnostics["chosen"][0] in range(policy.config.num_drafts)
+
+
+def test_default_task_and_prompt_cap_overrides_on_a_checkpoint_reach_its_processors(trained, tmp_path):
+    """`--policy.default_task` / `--policy.tokenizer_max_length` on a checkpoint (`--policy.path`, as lerobot-eval,
+    lerobot-rollout and a lerobot-train fine-tune load it) rebuild its saved preprocessor with the new values
+    (LeRobot 0.7's `make_advla_pre_post_processors_from_pretrained` hook): an empty task string gets the new
+    default task, and the fine-tuned checkpoint saves it."""
+    from lerobot.configs import parser
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_LANGUAGE_TOKENS
+
+    from lerobot_policy_advla.processor_advla import ADVLAPromptProcessorStep, ADVLATokenizerProcessorStep
+
+    ckpt, task = trained["ckpt"], "push the block to the goal"
+    cli_args = [f"--policy.default_task={task}", "--policy.tokenizer_max_length=200"]
+    cfg = PreTrainedConfig.from_pretrained(ckpt, cli_overrides=parser.get_cli_overrides("policy", cli_args))
+    assert cfg.default_task == task
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(ckpt))
+    assert next(s for s in pre.steps if isinstance(s, ADVLAPromptProcessorStep)).default_task == task
+    assert next(s for s in pre.steps if isinstance(s, ADVLATokenizerProcessorStep)).max_length == 200
+    obs = {k: v for k, v in raw_batch(1, 8).items() if k != "action"}
+    empty, named = pre({**obs, "task": [""]}), pre({**obs, "task": [task]})
+    assert torch.equal(empty[OBS_LANGUAGE_TOKENS], named[OBS_LANGUAGE_TOKENS])
+
+    out = tmp_path / "finetuned"
+    run_cli([cli("lerobot-train"), f"--policy.path={ckpt}", "--policy.device=cpu", f"--policy.default_task={task}",
+             "--dataset.repo_id=local/advla_tiny", f"--dataset.root={trained['dataset']}", "--steps=1",
+             "--batch_size=2", "--num_workers=0", "--save_freq=1", f"--output_dir={out}", "--trackio.enable=false"],
+            cwd=tmp_path)
+    saved = json.loads((out / "checkpoints" / "000001" / "pretrained_model" / "policy_preprocessor.json").read_text())
+    prompt = next(s for s in saved["steps"] if s["registry_name"] == "advla_prompt_processor")
+    assert prompt["config"]["default_task"] == task
 
 
 def test_plugin_is_discovered_in_a_fresh_interpreter():
