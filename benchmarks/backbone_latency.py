@@ -100,7 +100,7 @@ def build_policy(folder: Path, device: str, dtype: str):
     from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
     cfg = ADVLAConfig(
-        device=device, vlm_model_name=str(folder), load_vlm_weights=False, dtype=dtype, chunk_size=bs.HORIZON,
+        device=device, vlm_model_name=str(folder), load_vlm_weights=False, dtype=getattr(torch, dtype), chunk_size=bs.HORIZON,
         n_action_steps=5, num_drafts=bs.M, num_steps=4, inference_mode="adv",
         input_features={"observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),
                         "observation.state": PolicyFeature(FeatureType.STATE, (bs.STATE_DIM,))},

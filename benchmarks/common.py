@@ -546,7 +546,7 @@ def advla_config(setup: PolicySetup, **overrides):
             raise ValueError(f"size {setup.size!r} needs a SmolVLM folder (write_smolvlm_folder).")
         backbone = {"vlm_model_name": str(setup.folder), "load_vlm_weights": False}
     kwargs = dict(device=setup.device, input_features=inputs, output_features=outputs, chunk_size=setup.chunk_size,
-                  n_action_steps=setup.chunk_size, dtype=setup.dtype, **backbone)
+                  n_action_steps=setup.chunk_size, dtype=getattr(torch, setup.dtype), **backbone)
     return ADVLAConfig(**{**kwargs, **overrides})
 
 

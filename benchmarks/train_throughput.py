@@ -43,7 +43,7 @@ def make_step(policy, batch, accelerator):
     optimizer = cfg.get_optimizer_preset().build([p for p in policy.parameters() if p.requires_grad])
     policy, optimizer = accelerator.prepare(policy, optimizer)
     meters = {name: AverageMeter(name, ":.3f") for name in ("loss", "grad_norm", "lr", "update_s")}
-    tracker = MetricsTracker(len(batch["task"]), 1000, 10, meters, initial_step=0, accelerator=accelerator)
+    tracker = MetricsTracker(len(batch["task"]), 1000, 10, meters, initial_step=0)
     clip = cfg.get_optimizer_preset().grad_clip_norm
 
     def step():
