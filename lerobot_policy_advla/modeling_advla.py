@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
+from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
@@ -869,7 +870,8 @@ class ADVLAModel(nn.Module):
 
 
 class ADVLAPolicy(PreTrainedPolicy):
-    """LeRobot contract around ADVLAModel: input checks, action queue, diagnostics."""
+    """LeRobot contract around ADVLAModel: input checks, action queue, diagnostics, and the chunk-serving
+    contract of LeRobot's asynchronous engines and policy server (`chunk_inference_spec`)."""
 
     config_class = ADVLAConfig
     name = "advla"
@@ -961,14 +963,22 @@ class ADVLAPolicy(PreTrainedPolicy):
 
         The name is LeRobot's: `lerobot-rollout --inference.type=rtc` sets `policy.config.rtc_config` to the
         CLI's `--inference.rtc.*` config after loading the checkpoint, then calls `init_rtc_processor()` if
-        the policy has it (rollout/context.py), as SmolVLA and pi0 do.
+        the policy has it (rollout/context.py), as SmolVLA and pi0 do; `lerobot-policy-server` sets it before
+        the policy is built (remote_inference/deployment.py), so `__init__` runs this.
+
+        Raises ValueError when an enabled `rtc_config` asks for an RTC mode this configuration cannot run
+        (`serving_refusals`): the message names the field and the fix.
         """
         self.model.rtc_processor = None
         self._rtc_announced = False
-        if self.config.rtc_config is not None:
+        rtc = self.config.rtc_config
+        if rtc is not None:
+            refused = self.serving_refusals().get(f"rtc_{rtc.mode}") if rtc.enabled else None
+            if refused:
+                raise ValueError(f"ADVLA cannot run RTC mode {rtc.mode!r} with this configuration: {refused}")
             from lerobot.policies.rtc.modeling_rtc import RTCProcessor
 
-            self.model.rtc_processor = RTCProcessor(self.config.rtc_config)
+            self.model.rtc_processor = RTCProcessor(rtc)
 
     def _set_requires_grad(self) -> None:
         if self.config.verify_head_only:  # add a head to a trained policy: everything else stays as it was
@@ -1002,10 +1012,89 @@ class ADVLAPolicy(PreTrainedPolicy):
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self._coherence_tail: Tensor | None = None  # selection='coherent': the last chunk's unexecuted steps
         self.episode_ar_fallbacks = None
+        self._rtc_announced = False  # the RTC log line comes once per episode / served session
         reset_chunk_anchors()  # lerobot-eval resets the policy, not the postprocessor: drop stale chunk anchors
 
+    def drop_queued_actions(self) -> None:
+        """LeRobot's: empty the action queue (a new instruction, a text query); with selection='coherent' the
+        dropped chunk's plan goes too, so the next chunk is chosen as an episode's first (verified)."""
+        super().drop_queued_actions()
+        self._coherence_tail = None
+
+    # ---- serving contract (lerobot-rollout --inference.type=rtc|remote, lerobot-policy-server) --------------
+
+    def serving_refusals(self) -> dict[str, str]:
+        """The LeRobot execution modes (`ExecutionMode` values) this configuration cannot serve: {mode: why,
+        with the fix}. `chunk_inference_spec` declares every other mode ADVLA implements.
+
+        - ``chunk``: refused for selection='coherent' (adv): the draft nearest the previous chunk's unexecuted
+          steps needs those steps, and a plain-chunk caller never says which of its actions were still queued
+          when the next chunk starts (an aligned merge replaces the queue from the observation's cursor).
+          In ``rtc_guided`` the engine hands them over as `prev_chunk_left_over`, which coherent reads.
+        - ``rtc_guided``: refused for inference_mode='ar' (greedy text decoding, nothing to guide), for
+          verify_rounds > 0 (the re-integrated drafts are not guided) and for action_frame='chunk_relative'
+          (LeRobot re-anchors the leftover by subtraction, `reanchor_relative_rtc_prefix`; ADVLA's deltas
+          compose rotations, relative_actions.py).
+        - ``rtc_trained``: always (ADVLA is not trained with RTC prefix conditioning).
+        """
+        c = self.config
+        out = {ExecutionMode.RTC_TRAINED.value: (
+            "ADVLA is not trained with RTC prefix conditioning (no rtc_training_max_delay). Use "
+            "--inference.rtc.mode=guided (lerobot-rollout) or --execution.rtc.mode=guided (lerobot-policy-server).")}
+        if c.inference_mode == "adv" and c.selection == "coherent":
+            out[ExecutionMode.CHUNK.value] = (
+                "selection='coherent' runs the draft nearest the previous chunk's unexecuted steps, and plain chunks "
+                "never tell the policy which steps those are (the engine may replace the queue from the new "
+                "observation's cursor). Serve it with RTC, where they arrive as prev_chunk_left_over: "
+                "`lerobot-rollout --inference.type=rtc`, or `lerobot-policy-server --execution.supported_modes="
+                "'[rtc_guided]'` with `lerobot-rollout --inference.type=remote --inference.mode=rtc_guided`; or run "
+                "`--inference.type=sync`, or pick another --policy.selection.")
+        plain = ("serve plain chunks instead (`--inference.rtc.enabled=false` locally, `--inference.mode=chunk` "
+                 "remotely) or use `--inference.type=sync`")
+        if c.inference_mode == "ar":
+            out[ExecutionMode.RTC_GUIDED.value] = (
+                "inference_mode='ar' decodes the action text greedily and has no draft to guide towards the previous "
+                f"chunk's leftover. Use --policy.inference_mode=adv (or diffusion), or {plain}.")
+        elif c.inference_mode == "adv" and c.verify_rounds:
+            out[ExecutionMode.RTC_GUIDED.value] = (
+                f"verify_rounds={c.verify_rounds} re-integrates the kept drafts without RTC guidance, so the executed "
+                f"chunk would ignore the previous one. Use --policy.verify_rounds=0, or {plain}.")
+        elif c.action_frame == "chunk_relative":
+            out[ExecutionMode.RTC_GUIDED.value] = (
+                "action_frame='chunk_relative' composes rotations (relative_actions.py), and LeRobot's RTC re-anchors "
+                "the previous chunk's leftover to the new state by plain subtraction (reanchor_relative_rtc_prefix), "
+                f"which ADVLA's relative step refuses. Use --policy.action_frame=absolute, or {plain}.")
+        return out
+
     def supports_rtc(self) -> bool:
-        return True
+        """LeRobot's RTC gate: True unless `serving_refusals` refuses ``rtc_guided`` (ar, verify_rounds,
+        chunk_relative). Guided drafts: every flow draft follows the leftover; masked drafts fix its first
+        inference_delay steps (`ADVLAModel.rtc_fixed_steps`)."""
+        return ExecutionMode.RTC_GUIDED.value not in self.serving_refusals()
+
+    def chunk_inference_spec(self) -> ChunkPolicySpec:
+        """ADVLA's chunk-serving contract (LeRobot's default checks first: one observation step, no history).
+
+        `predict_action_chunk` takes one preprocessed current observation and returns (B, chunk_size, A)
+        normalized actions that the postprocessor turns into a whole chunk (absolute or chunk-relative).
+        Declared: prediction_steps=chunk_size, execution_steps=n_action_steps, the modes `serving_refusals`
+        does not refuse (the refused ones and why are logged once), no trained RTC, and
+        retains_session_state=False: no chunk call depends on an earlier one (coherent reads the plan from
+        `prev_chunk_left_over`; only `select_action`, the sync engine's path, keeps a queue and a plan).
+        Raises ValueError (naming the fields) if no mode is left.
+        """
+        spec = super().chunk_inference_spec()
+        refused = self.serving_refusals()
+        modes = tuple(m for m in (ExecutionMode.CHUNK, ExecutionMode.RTC_GUIDED) if m.value not in refused)
+        if not modes:
+            raise ValueError("ADVLA cannot serve this configuration in any mode: " + " ".join(
+                f"{m}: {why}" for m, why in refused.items()))
+        if not getattr(self, "_refusals_logged", False):
+            self._refusals_logged = True
+            for mode in (ExecutionMode.CHUNK, ExecutionMode.RTC_GUIDED):
+                if mode.value in refused:
+                    logger.info("ADVLA declares no %r execution mode: %s", mode.value, refused[mode.value])
+        return replace(spec, modes=modes, training_max_delay=0, retains_session_state=False)
 
     # ---- inputs -------------------------------------------------------------------------------------------
 
@@ -1082,18 +1171,32 @@ class ADVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None,
-                             generator: torch.Generator | None = None, coherence_tail: Tensor | None = None,
+                             generator: torch.Generator | None = None, coherence_tail: Tensor | None = None, *,
+                             inference_delay: int | None = None, prev_chunk_left_over: Tensor | None = None,
                              **kwargs) -> Tensor:
         """(B, chunk_size, A) normalized actions; diagnostics of the call in `self.last_diagnostics`.
 
-        coherence_tail (B, T, A): the previous chunk's unexecuted steps, for selection='coherent' (`select_action`
-        passes its own; None = an episode's first chunk)."""
+        RTC (LeRobot's call: `inference_delay`, `prev_chunk_left_over` (T, A) or (B, T, A), normalized, the
+        previous chunk's unexecuted steps from the engine's cursor on): the drafts are guided (`ADVLAModel.draft`,
+        `rtc_fixed_steps`). `execution_horizon` may come in `kwargs`.
+        coherence_tail (B, T, A): the previous chunk's unexecuted steps, for selection='coherent'. None: the
+        leftover when one is given (rows beyond the chunk dropped; rows past the real leftover are the engine's
+        padding, its last action repeated), else an episode's first chunk (verified). `select_action` passes
+        its own. The call keeps no state."""
         self.eval()
         ids, mask = self._prompt(batch)
-        rtc = {k: kwargs[k] for k in ("inference_delay", "prev_chunk_left_over", "execution_horizon") if k in kwargs}
+        rtc = {"inference_delay": inference_delay, "prev_chunk_left_over": prev_chunk_left_over}
+        if "execution_horizon" in kwargs:
+            rtc["execution_horizon"] = kwargs["execution_horizon"]
+        from_leftover = (coherence_tail is None and prev_chunk_left_over is not None
+                         and self.config.selection == "coherent" and self.config.inference_mode == "adv")
+        if from_leftover:  # the plan the RTC engine hands over: the previous chunk's unexecuted steps
+            coherence_tail = self.model.rtc_prefix(prev_chunk_left_over, ids.shape[0], 1, prev_chunk_left_over)
         out = self.model.sample_actions(self._images(batch), ids, mask, noise=noise, generator=generator,
                                         coherence_tail=coherence_tail, **rtc)
         self.last_diagnostics = self._diagnostics(out)
+        if from_leftover:
+            self.last_diagnostics["coherence_tail"] = "prev_chunk_left_over"
         if out.fallback is not None:
             self._count_ar_fallbacks(out.fallback)
         # ar mode decodes text and ignores the leftover (out.drafts is None there); flow drafts are guided over the
@@ -1109,14 +1212,16 @@ class ADVLAPolicy(PreTrainedPolicy):
         self.last_diagnostics["rtc_guided"] = guided
         if "masked" in sources and has_leftover:
             self.last_diagnostics["rtc_fixed_steps"] = n_fixed
-        if guided and not self._rtc_announced:  # once per processor: a log line that says RTC really is on
+        if guided and not self._rtc_announced:  # once per episode: a log line that says RTC really is on
             self._rtc_announced = True
             masked = (f"; {sources.count('masked')} masked draft(s) with their first {n_fixed} step(s) fixed to it"
                       if "masked" in sources else "")
+            then = ("the draft nearest the leftover runs (selection='coherent', no verify pass)" if from_leftover
+                    else "verified")
             logger.info(
                 "ADVLA RTC guidance active: %d draft(s) guided towards the previous chunk's leftover%s "
-                "(inference_delay=%s, execution_horizon=%s), then verified.",
-                n_flow, masked, rtc.get("inference_delay"), self.config.rtc_config.execution_horizon,
+                "(inference_delay=%s, execution_horizon=%s), then %s.",
+                n_flow, masked, rtc.get("inference_delay"), self.config.rtc_config.execution_horizon, then,
             )
         return out.actions
 

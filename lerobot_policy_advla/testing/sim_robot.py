@@ -117,10 +117,17 @@ class SimArmConfig(RobotConfig):
 
 
 class SimArm(Robot):
-    """The simulated arm (see the module docstring for its dynamics and cameras)."""
+    """The simulated arm (see the module docstring for its dynamics and cameras).
+
+    Position-controlled, so it declares LeRobot's position hold (`supports_position_hold`): while an engine
+    withholds motion (RTC start-up, a remote round trip), `lerobot-rollout` re-sends the last applied targets
+    (`send_action` returns every joint's clipped target, as the hold needs). Those re-sent targets reach
+    `send_action`, so they are in `action_log` too. Remote rollouts (`--inference.type=remote`) require a hold.
+    """
 
     config_class = SimArmConfig
     name = SIM_ARM
+    supports_position_hold = True
 
     def __init__(self, config: SimArmConfig):
         super().__init__(config)
