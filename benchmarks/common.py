@@ -376,8 +376,8 @@ def machine_line(info: dict) -> str:
     gpu = f", GPU {info['gpu']}" if "gpu" in info else ""
     return (f"{info['cpu']} ({info['cpu_count']} cores, torch threads {info['torch_threads']}){gpu}, device "
             f"`{info['device']}`, load average (1 min) {info['load_avg_1min_start']} at start / "
-            f"{info.get('load_avg_1min_end', '?')} at end, torch {info['torch']}, transformers {info['transformers']}, "
-            f"commit {info['git_commit']}")
+            f"{info.get('load_avg_1min_end', '?')} at end, lerobot {info.get('lerobot', '?')}, torch {info['torch']}, "
+            f"transformers {info['transformers']}, commit {info['git_commit']}")
 
 
 # ---- SmolLM2 tokenizer and local SmolVLM folders ----------------------------------------------------------------

@@ -12,6 +12,7 @@ Order: latency, training throughput, data loading, verifier ablations, simulatio
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -28,6 +29,32 @@ def collect(results: Path) -> list[Path]:
     return sorted(files, key=lambda p: (next((rank[k] for k in ORDER if p.stem.startswith(k)), len(ORDER)), p.name))
 
 
+def lerobot_version(result: object, depth: int = 0) -> str | None:
+    """The LeRobot version a results JSON was measured on (its machine record's `lerobot`), searched a few levels
+    deep (some scripts nest one machine record per stage); None when the file records none."""
+    if isinstance(result, dict):
+        if isinstance(result.get("lerobot"), str):
+            return result["lerobot"]
+        children = result.values()
+    elif isinstance(result, list):
+        children = result[:1]
+    else:
+        return None
+    for child in children if depth < 4 else ():
+        found = lerobot_version(child, depth + 1)
+        if found:
+            return found
+    return None
+
+
+def provenance(md: Path, readme_dir: Path) -> str:
+    """The source line under a copied table: its files and the LeRobot version its JSON names."""
+    src = f"<sub>source: `{md.relative_to(readme_dir).as_posix()}` and `.json`"
+    js = md.with_suffix(".json")
+    version = lerobot_version(json.loads(js.read_text())) if js.is_file() else None
+    return f"{src}; measured on LeRobot {version}</sub>" if version else f"{src}; LeRobot version not recorded</sub>"
+
+
 def section(results: Path, readme_dir: Path) -> str:
     parts = []
     for md in collect(results):
@@ -35,7 +62,7 @@ def section(results: Path, readme_dir: Path) -> str:
         text = text.replace("\n# ", "\n#### ").removeprefix("# ")  # demote the scripts' titles under Results
         png = md.with_suffix(".png")
         plot = f"\n\n![{md.stem}]({png.relative_to(readme_dir).as_posix()})" if png.is_file() else ""
-        parts.append(f"### {text}{plot}\n\n<sub>source: `{md.relative_to(readme_dir).as_posix()}` and `.json`</sub>")
+        parts.append(f"### {text}{plot}\n\n{provenance(md, readme_dir)}")
     return "\n\n".join(parts) if parts else "_No measurements recorded yet._"
 
 
@@ -62,7 +89,7 @@ def update_backbones(readme: Path, results: Path) -> str:
     if body.startswith("# "):  # the script's own title line: the README has its own heading
         body = body.split("\n", 1)[1].strip()
     return replace_between(readme, BACKBONES_BEGIN, BACKBONES_END,
-                           f"\n{body}\n\n<sub>source: `{md.relative_to(readme.parent).as_posix()}` and `.json`</sub>\n")
+                           f"\n{body}\n\n{provenance(md, readme.parent)}\n")
 
 
 def main(argv=None) -> int:
