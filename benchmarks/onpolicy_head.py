@@ -95,7 +95,7 @@ def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *,
 
 
 def stage_collect(args) -> dict:
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
     from tqdm import tqdm
     from verifier import load_policy
@@ -285,7 +285,7 @@ def executed(follow: str, raw: np.ndarray, err: np.ndarray, scores: dict) -> np.
 
 
 def stage_rank(args) -> dict:
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
     from tqdm import tqdm
     from verifier import load_policy

@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     p.add_argument("--results", type=Path, default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
     from verifier import load_policy
 

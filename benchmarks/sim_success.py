@@ -4,12 +4,12 @@
         --tasks button-press-topdown-v3 --episodes 20 --max-steps 500
 
 Every mode runs the same tasks and seeds (seeds start_seed .. start_seed + episodes - 1 per task), through
-LeRobot's own evaluation loop (`lerobot_eval.eval_policy`: `make_env`, `preprocess_observation`, the env and
-policy processors, `select_action`), with no video rendering. Only the inference mode (and nothing else) is
+LeRobot's own evaluation loop (`lerobot_eval.eval_policy`: `make_env`'s `LocalVectorEnv`,
+`prepare_canonical_observation`, the env and policy processors, `select_action`), with no video rendering. Only the inference mode (and nothing else) is
 switched on the one loaded policy between runs.
 
-Budget: --max-steps caps each episode (MetaWorld's own limit is 500; an episode succeeds as soon as the task
-does), --episodes sets the number of seeds per task. Renderer: `fast` lowers the shadow-map resolution to 1024
+Budget: --max-steps caps each episode (`eval_policy(max_episode_steps=...)`, what `--eval.max_episode_steps`
+sets in lerobot-eval; MetaWorld's own limit is 500; an episode succeeds as soon as the task does), --episodes sets the number of seeds per task. Renderer: `fast` lowers the shadow-map resolution to 1024
 and turns off multisampling; at the policy's input size the frames stay within a few 1/255 of MetaWorld's
 default render (measured per task, `renderer_check` in the JSON), at about 2-3x fewer ms per step. `default`
 renders exactly as lerobot-eval does (what the demo's recorder trains on).
@@ -48,23 +48,29 @@ RENDERERS = {"fast": {"shadowsize": 1024, "offsamples": 0}, "default": {}}
 # ---- env -----------------------------------------------------------------------------------------------------
 
 
-def metaworld_env(sub_env):
-    """The `lerobot.envs.metaworld.MetaworldEnv` under gymnasium wrappers."""
-    return sub_env.unwrapped
+def metaworld_envs(vec_env) -> list:
+    """The `lerobot.sim.integrations.metaworld.MetaworldEnv` objects a LeRobot `LocalVectorEnv` steps.
+
+    LeRobot 0.7 exposes no accessor: `LocalVectorEnv._envs` holds them (built when the vector env is created,
+    their MuJoCo sims lazily on the first reset), unwrapped.
+    """
+    envs = [getattr(env, "unwrapped", env) for env in vec_env._envs]
+    if not envs or not all(hasattr(env, "_ensure_env") for env in envs):
+        raise TypeError(f"expected a LocalVectorEnv of MetaworldEnv (built, in this process), got {envs or vec_env}")
+    return envs
 
 
-def configure(vec_env, renderer: str, max_steps: int) -> None:
-    """Apply the renderer quality and the step budget to every sub-env of a LeRobot MetaWorld vector env.
+def configure(vec_env, renderer: str) -> None:
+    """Apply the renderer quality to every sub-env of a LeRobot MetaWorld vector env.
 
     The render quality must be set before MuJoCo's offscreen context exists (it is created on the first render),
-    so it is applied right after the lazy `MetaworldEnv._ensure_env` builds the simulator.
+    so it is applied right after the lazy `MetaworldEnv._ensure_env` builds the simulator. The step budget is
+    `evaluate`'s (`eval_policy(max_episode_steps=...)`).
     """
     settings = RENDERERS[renderer]
-    for sub in vec_env.envs:
-        env = metaworld_env(sub)
-        env._max_episode_steps = max_steps  # what lerobot_eval.rollout reads as its step limit
-        if not settings:
-            continue
+    if not settings:
+        return
+    for env in metaworld_envs(vec_env):
         build = env._ensure_env
 
         def ensure(env=env, build=build):
@@ -78,20 +84,24 @@ def configure(vec_env, renderer: str, max_steps: int) -> None:
         env._ensure_env = ensure
 
 
-def make_vec_env(task: str, n_envs: int, renderer: str, max_steps: int):
-    from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+def make_vec_env(task: str, n_envs: int, renderer: str):
+    """(LeRobot's MetaWorld config with its features from the sim, as lerobot-eval fills them; the vector env)."""
+    from dataclasses import replace
+
+    from lerobot.envs import descriptor_features
+    from lerobot.envs.configs import MetaworldEnvConfig
     from lerobot.envs.factory import make_env
 
     env_cfg = MetaworldEnvConfig(task=task)
-    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)
+    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)  # {task: {0: LocalVectorEnv}}
     vec_env = envs[task][0]
-    configure(vec_env, renderer, max_steps)
-    return env_cfg, vec_env
+    configure(vec_env, renderer)
+    return replace(env_cfg, features=descriptor_features(vec_env.descriptor)), vec_env
 
 
 def renderer_check(task: str, renderer: str, image_size: int) -> dict:
     """Largest and mean |renderer - default| of the seed-0 reset frame at the policy's input size, in 1/255."""
-    from lerobot.envs.metaworld import MetaworldEnv
+    from lerobot.sim.integrations.metaworld import MetaworldEnv
 
     from lerobot_policy_advla.demo.metaworld_data import policy_image
 
@@ -131,7 +141,7 @@ def load_policy(checkpoint: Path, env_cfg, device: str):
     return policy, pre, post, env_pre, env_post
 
 
-def evaluate(policy, procs, vec_env, mode: str, episodes: int, start_seed: int) -> dict:
+def evaluate(policy, procs, vec_env, mode: str, episodes: int, start_seed: int, max_steps: int = 500) -> dict:
     """`episodes` episodes of one mode, one batched rollout at a time (seeds start_seed.. as one eval_policy call).
 
     In `ar` mode also the chunks per episode and how many of them fell back to a flow draft (invalid action text,
@@ -148,7 +158,7 @@ def evaluate(policy, procs, vec_env, mode: str, episodes: int, start_seed: int) 
         chunks0 = policy.ar_chunk_count if mode == "ar" else 0  # ADVLA's tally; other policy types have none
         with torch.no_grad():
             info = eval_policy(vec_env, policy, env_pre, env_post, pre, post, n_episodes=n_envs,
-                               max_episodes_rendered=0, start_seed=start)
+                               max_episodes_rendered=0, start_seed=start, max_episode_steps=max_steps)
         out["successes"] += [bool(e["success"]) for e in info["per_episode"]]
         out["seeds"] += [int(e["seed"]) for e in info["per_episode"]]
         if mode == "ar":  # every row of a batched rollout is asked for the same number of chunks
@@ -200,13 +210,13 @@ def run(args) -> dict:
     per_task: dict[str, dict] = {}
     checks = []
     for task in args.tasks:
-        env_cfg, vec_env = make_vec_env(task, args.batch_size, args.renderer, args.max_steps)
+        env_cfg, vec_env = make_vec_env(task, args.batch_size, args.renderer)
         policy, *procs = load_policy(args.checkpoint, env_cfg, args.device)
         image_size = policy.config.image_size or policy.model.backbone.native_image_size
         if args.renderer != "default":
             checks.append({"task": task, **renderer_check(task, args.renderer, image_size)})
-        per_task[task] = {mode: evaluate(policy, procs, vec_env, mode, args.episodes, args.start_seed)
-                          for mode in args.modes}
+        per_task[task] = {mode: evaluate(policy, procs, vec_env, mode, args.episodes, args.start_seed,
+                                         args.max_steps) for mode in args.modes}
         vec_env.close()
     common.finish_machine_info(info)
     modes = {}

@@ -495,7 +495,7 @@ def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict
 
     per_task: dict[str, dict] = {}
     for task in TASKS:
-        env_cfg, vec_env = sim_success.make_vec_env(task, 1, "fast", args.sim_max_steps)
+        env_cfg, vec_env = sim_success.make_vec_env(task, 1, "fast")
         policy, *procs = sim_success.load_policy(checkpoint, env_cfg, "cpu")
         saved = {k: getattr(policy.config, k) for o in variants.values() for k in o}
         per_task[task] = {}
@@ -504,7 +504,7 @@ def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict
                 setattr(policy.config, k, v)
             mode = getattr(policy.config, "inference_mode", name)  # another policy type (SmolVLA): its own name
             per_task[task][name] = sim_success.evaluate(policy, procs, vec_env, mode, args.sim_episodes,
-                                                        args.sim_start_seed)
+                                                        args.sim_start_seed, args.sim_max_steps)
             for k, v in saved.items():
                 setattr(policy.config, k, v)
         vec_env.close()

@@ -99,7 +99,7 @@ def swap_instruction(batches: list[dict], explicit: str | None) -> str:
     tasks = sorted({t for b in batches for t in b["task"]})
     if len(tasks) > 1:
         return tasks[1]
-    from lerobot.envs.metaworld import TASK_DESCRIPTIONS
+    from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
 
     return next(TASK_DESCRIPTIONS[k] for k in FALLBACK_SWAP_TASKS if TASK_DESCRIPTIONS[k] != tasks[0])
 
