@@ -37,7 +37,8 @@ def smollm2_tokenizer(request, tmp_path_factory):
     bos = eos = <|im_start|>, and its save_pretrained/from_pretrained round trip turns every space into unk.
     So the backend tokenizer.json is saved and reloaded directly, minus the 5 spurious infill tokens
     (ids 49152-49156, outside the model's vocab). Specials: bos <|im_start|> (1), eos <|im_end|> (2),
-    pad <|endoftext|> (0; ours, kept distinct from eos). Encoding with add_special_tokens=True prepends bos.
+    pad <|endoftext|> (0; ours, kept distinct from eos). Encoding adds no special token (the GGUF's
+    add_bos_token is false).
     """
     from lerobot_policy_advla.testing.smollm2 import SMOLLM2_GGUF, SMOLLM2_VOCAB_SIZE, gguf_dir, tokenizer_json
 

@@ -120,5 +120,7 @@ def test_smollm2_merges_a_space_with_the_minus_and_the_end_marker(smollm2_tokeni
     assert pieces == ["1", "2", " -", "3", " ", "0", " |"]
     assert [tok.decode([i]) for i in _ids(tok, "|")] == ["|"]
     assert _ids(tok, "Action: -3 |") != _ids(tok, "Action: ") + _ids(tok, "-3 |")
-    assert tok("12 |").input_ids[0] == tok.bos_token_id  # add_special_tokens=True prepends BOS
+    # add_special_tokens=True adds nothing: the GGUF says `tokenizer.ggml.add_bos_token = False` and transformers
+    # 5.22's conversion honours it (5.5's prepended BOS); the plugin always encodes with add_special_tokens=False
+    assert tok("12 |").input_ids == _ids(tok, "12 |")
     assert (tok.pad_token_id, tok.bos_token_id, tok.eos_token_id) == (0, 1, 2)
