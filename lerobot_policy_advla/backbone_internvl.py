@@ -1,6 +1,6 @@
 """InternVL3.5 in transformers' own format (`InternVLForConditionalGeneration`, the ``-HF`` checkpoints).
 
-Layout in transformers 5.5.4: ``vlm.model.vision_tower`` (InternViT), ``vlm.model.multi_modal_projector`` (after
+Layout in transformers 5.22 (unchanged since 5.5): ``vlm.model.vision_tower`` (InternViT), ``vlm.model.multi_modal_projector`` (after
 a 0.5 pixel shuffle), ``vlm.model.language_model`` (a Qwen3 / Qwen2 model) and ``vlm.lm_head``.
 
 Convention (ours: InternVL's dynamic tiling is replaced by one tile per camera, so every camera costs the same

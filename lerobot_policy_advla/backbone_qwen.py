@@ -1,6 +1,6 @@
 """Qwen2.5-VL (`Qwen2_5_VLForConditionalGeneration`) as an ADVLA backbone: M-RoPE positions over the image grid.
 
-Layout in transformers 5.5.4: ``vlm.model.visual`` (the ViT with 2x2 patch merger), ``vlm.model.language_model``
+Layout in transformers 5.22 (unchanged since 5.5): ``vlm.model.visual`` (the ViT with 2x2 patch merger), ``vlm.model.language_model``
 (`Qwen2_5_VLTextModel`, final norm included) and ``vlm.lm_head``.
 
 Convention (ours, fixed so that a checkpoint always sees the same token layout):
