@@ -2,17 +2,17 @@
 
     python -m lerobot_policy_advla.video_convert <image dataset folder> <new folder>
 
-LeRobot 0.6.1 has the conversion (`lerobot-edit-dataset --operation.type convert_image_to_video`, i.e.
+LeRobot has the conversion (`lerobot-edit-dataset --operation.type convert_image_to_video`, i.e.
 `lerobot.datasets.dataset_tools.convert_image_to_video_dataset`, which this calls with its default encoder:
-AV1, g=2, crf 30, yuv420p), but it drops the cameras' entries from `meta/stats.json`, and `lerobot-train` then
-fails in `make_dataset` with ``KeyError: 'observation.image'`` (it writes ImageNet stats into those entries,
+AV1, g=2, crf 30, yuv420p), but it drops the cameras' entries from `meta/stats.json` (0.6.1 and 0.7.1 alike),
+and `lerobot-train` then fails in `make_dataset` with ``KeyError: 'observation.image'`` (it writes ImageNet stats into those entries,
 `--dataset.use_imagenet_stats`, on by default). This copies the cameras' stats back from the source (they
 describe the same frames before encoding, which is also how LeRobot's recorder computes the stats of a video
 dataset) and keeps this project's recording summary (`meta/advla_recording.json`) when there is one.
 
 Video decoding is lossy: on advla-demo's 128 px MetaWorld frames the default encoder changes pixels by ~3/255 on
-average (4% of them by more than 10/255). For an exact read of an existing image dataset instead, keep the images
-and switch on the column query (`ADVLA_COLUMN_QUERY=1`, `lerobot_policy_advla/column_query.py`).
+average (4% of them by more than 10/255). For exact pixels keep the images: LeRobot 0.7 reads an image-stored
+dataset one PNG per camera per sample (docs/data.md).
 """
 
 from __future__ import annotations

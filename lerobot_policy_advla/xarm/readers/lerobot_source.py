@@ -1,6 +1,6 @@
 """Reader for existing LeRobot datasets (v3.0) through a `DatasetMapping`.
 
-lerobot 0.6.1 reads codebase v3.0 only. Older datasets are refused with the exact commands that
+LeRobot 0.7.1 (like 0.6.1) reads codebase v3.0 only. Older datasets are refused with the exact commands that
 convert them (`version_error`); nothing is converted behind the user's back, since the v2.0 -> v2.1
 step needs another lerobot version and pushes to the Hub.
 """
@@ -30,7 +30,7 @@ def version_error(repo_id: str, version: str, root: str | Path | None) -> Conver
     root_arg = f"--root={root}" if root else "--root=<local folder>"
     v21_to_v30 = f"python -m lerobot.scripts.convert_dataset_v21_to_v30 --repo-id={repo_id} {root_arg} --push-to-hub=false"
     if version.startswith("v2.1"):
-        steps = f"Convert it in place with lerobot 0.6.1:\n    {v21_to_v30}"
+        steps = f"Convert it in place with lerobot 0.7.1:\n    {v21_to_v30}"
     elif version.startswith("v2.0") or version.startswith("v1"):
         steps = (
             "It needs two steps:\n"
@@ -38,12 +38,12 @@ def version_error(repo_id: str, version: str, root: str | Path | None) -> Conver
             "Hub and pushes the result back, so run it on a copy you can write to):\n"
             "    pip install 'lerobot==0.3.3' && python -m lerobot.datasets.v21.convert_dataset_v20_to_v21 "
             "--repo-id=<your copy of " + repo_id + ">\n"
-            f"  2. v2.1 -> v3.0, with lerobot 0.6.1:\n    {v21_to_v30}"
+            f"  2. v2.1 -> v3.0, with lerobot 0.7.1:\n    {v21_to_v30}"
         )
     else:
-        steps = "Only v3.0 datasets can be read by lerobot 0.6.1."
+        steps = "Only v3.0 datasets can be read by lerobot 0.7.1."
     return ConversionError(
-        f"{repo_id} is a LeRobotDataset {version}; lerobot 0.6.1 (and this converter) read {SUPPORTED_VERSION} only. "
+        f"{repo_id} is a LeRobotDataset {version}; lerobot 0.7.1 (and this converter) read {SUPPORTED_VERSION} only. "
         f"{steps}\nThen rerun advla-port-xarm with --root pointing at the converted folder."
     )
 
