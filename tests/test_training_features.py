@@ -1,27 +1,31 @@
-"""Training features LeRobot users expect, through the real CLIs: resume, DDP (2 CPU processes), bf16, LoRA.
+"""Training features LeRobot users expect, through the real CLIs: resume, DDP (2 CPU processes), bf16, LoRA,
+and what LeRobot 0.7 adds: EMA, gradient accumulation, processors rebuilt from a checkpoint, tokenizer artifacts.
 
-Resume. LeRobot 0.6.1 restores the step, optimizer, scheduler, the python/numpy/torch RNG states and the
-sampler position (`load_training_state`, `EpisodeAwareSampler` + `compute_sampler_state`). One thing it does not
-line up: the RNG is restored *before* the DataLoader iterator is created, and creating an iterator draws one
-number from torch's global RNG (`_BaseDataLoaderIter.__init__`: `_base_seed = torch.empty((), int64).random_()`
-since lerobot-train passes no `generator`). The uninterrupted run drew that number at its start, the resumed run
-draws it right after the restore, so every later `torch.rand*` call - ADVLA's flow-matching noise and time - is
-shifted by one draw. Data order, step, LR schedule and the AR loss of the first resumed step match exactly; the
-FM loss does not. The exact-match check therefore resumes once more with that single draw neutralized (a
-launcher wraps the iterator's construction in `torch.random.fork_rng`; nothing else changes) and requires
-bit-identical losses and final weights. Both runs stay inside the first epoch, where no other iterator is built.
+Resume. LeRobot restores the step, optimizer, scheduler, the python/numpy/torch RNG states and the sampler
+position (`resume_before_prepare` / `resume_after_prepare`, `EpisodeAwareSampler` + `compute_sampler_state`).
+Since 0.7 the DataLoader gets its own seeded `generator`, so building the resumed run's iterator no longer draws
+from torch's global RNG (0.6.1 did: every later `torch.rand*` call - ADVLA's flow-matching noise and time - was
+shifted by one draw and the FM loss differed). The resumed run must now match the uninterrupted one exactly:
+every logged loss and the final weights, bit for bit. Both runs stay inside the first epoch.
 
 DDP. `accelerate launch --multi_gpu --num_processes 2` with `--policy.device=cpu` gives 2 gloo processes
-(DistributedType.MULTI_CPU). NOTE: `accelerate launch --cpu --num_processes 2` (the line in
-offline-feasibility.md section 6) starts ONE process in accelerate 1.14 (`--cpu` selects the simple launcher,
-which ignores num_processes without mpirun): its logs show "Effective batch size: 2 x 1".
+(DistributedType.MULTI_CPU). NOTE: `accelerate launch --cpu --num_processes 2` starts ONE process (`--cpu`
+selects the simple launcher, which ignores num_processes without mpirun).
+
+FSDP2 (`--parallelism.dp_shard=2`) cannot run on CPU: accelerate 1.16 turns the FSDP plugin on only for
+accelerator devices (`AcceleratorState`: MULTI_GPU/XPU/NPU/...), so a 2-process CPU run stays MULTI_CPU and
+`Accelerator.__init__` refuses LeRobot's ParallelismConfig ("ParallelismConfig is only compatible
+DistributedType.FSDP (version 2) or DistributedType.Multi{Device} or DistributedType.DEEPSPEED, but got
+DistributedType.MULTI_CPU."). `test_fsdp_on_cpu_is_refused_by_accelerate_as_documented` pins that message.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import re
 import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -37,28 +41,6 @@ SMALL_POLICY = [
 ]
 RESUME_STEPS, RESUME_MID = 8, 4  # 24 frames / batch 2 = 12 steps per epoch: both halves in epoch 0
 LOSS_KEYS = {"loss", "loss_ar", "loss_fm", "ar_token_acc", "action_text_len"}
-
-NEUTRAL_ITER_LAUNCHER = '''
-"""lerobot-train, except that building a DataLoader iterator does not consume torch's global RNG (diagnostic)."""
-import sys
-
-import torch
-import torch.utils.data.dataloader as dataloader
-
-_init = dataloader._BaseDataLoaderIter.__init__
-
-
-def _init_without_global_draw(self, loader):
-    with torch.random.fork_rng(devices=[]):
-        _init(self, loader)
-
-
-dataloader._BaseDataLoaderIter.__init__ = _init_without_global_draw
-
-from lerobot.scripts.lerobot_train import main
-
-sys.exit(main())
-'''
 
 # Records, per rank, the keys of every output dict that ADVLAPolicy.forward returns (a spy, the call is unchanged).
 FORWARD_SPY_LAUNCHER = '''
@@ -114,25 +96,55 @@ def dataset(tmp_path_factory):
 # ---- resume ------------------------------------------------------------------------------------------------
 
 
+# Simulates LeRobot 0.6.1's resume bug (the mutation the exact-resume test must catch): building the resumed
+# run's DataLoader iterator draws one number from torch's global RNG.
+GLOBAL_DRAW_LAUNCHER = '''
+import sys
+
+import torch
+import torch.utils.data.dataloader as dataloader
+
+_init = dataloader._BaseDataLoaderIter.__init__
+
+
+def _init_with_global_draw(self, loader):
+    torch.empty((), dtype=torch.int64).random_()
+    _init(self, loader)
+
+
+dataloader._BaseDataLoaderIter.__init__ = _init_with_global_draw
+
+from lerobot.scripts.lerobot_train import main
+
+sys.exit(main())
+'''
+
+
 @pytest.fixture(scope="module")
 def resumed(dataset, tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     full = run_cli([cli("lerobot-train"), *train_args(dataset, root / "full", RESUME_STEPS, RESUME_MID)], cwd=root)
     mid_config = root / "full" / "checkpoints" / f"{RESUME_MID:06d}" / "pretrained_model" / "train_config.json"
-    resume = [f"--config_path={mid_config}", "--resume=true"]
-    plain = run_cli([cli("lerobot-train"), *resume, f"--output_dir={root / 'plain'}"], cwd=root)
-    launcher = root / "train_neutral_iter.py"
-    launcher.write_text(NEUTRAL_ITER_LAUNCHER)
-    exact = run_cli([sys.executable, str(launcher), *resume, f"--output_dir={root / 'exact'}"], cwd=root)
+    plain = run_cli([cli("lerobot-train"), f"--config_path={mid_config}", "--resume=true",
+                     f"--output_dir={root / 'plain'}"], cwd=root)
     last = f"{RESUME_STEPS:06d}"
     return {
+        "root": root, "mid_config": mid_config,
         "full": step_logs(full.stdout + full.stderr), "plain": step_logs(plain.stdout + plain.stderr),
-        "exact": step_logs(exact.stdout + exact.stderr), "plain_log": plain.stdout + plain.stderr,
-        "ckpt": {name: root / name / "checkpoints" / last for name in ("full", "plain", "exact")},
+        "plain_log": plain.stdout + plain.stderr,
+        "ckpt": {name: root / name / "checkpoints" / last for name in ("full", "plain")},
     }
 
 
-@pytest.mark.slow  # heavy tier: three lerobot-train runs (74 s under load)
+def _same_as_uninterrupted(full: dict, resumed: dict, a: dict, b: dict) -> list[str]:
+    """What differs between the second half of the uninterrupted run and the resumed run."""
+    diffs = [f"step {step} {key}: {resumed[step][key]} != {full[step][key]}"
+             for step in range(RESUME_MID + 1, RESUME_STEPS + 1) for key in ("loss", "loss_ar", "loss_fm", "grdn", "lr")
+             if resumed[step][key] != full[step][key]]
+    return diffs + [f"weights {k}" for k in a if not torch.equal(a[k], b[k])][:3]
+
+
+@pytest.mark.slow  # heavy tier: two lerobot-train runs (and a third for the mutation below)
 def test_resume_continues_at_the_saved_step_with_the_same_lr_schedule_and_data(resumed):
     full, plain = resumed["full"], resumed["plain"]
     second_half = list(range(RESUME_MID + 1, RESUME_STEPS + 1))
@@ -142,26 +154,25 @@ def test_resume_continues_at_the_saved_step_with_the_same_lr_schedule_and_data(r
     for step in second_half:
         for key in ("smpl", "lr", "action_text_len"):  # samples seen, LR schedule, same batches (text lengths)
             assert plain[step][key] == full[step][key], (step, key, plain[step], full[step])
-    # The first resumed step runs the restored weights on the same batch: the AR loss (no noise involved) matches.
-    assert plain[RESUME_MID + 1]["loss_ar"] == full[RESUME_MID + 1]["loss_ar"]
     state = json.loads((resumed["ckpt"]["plain"] / "training_state" / "training_step.json").read_text())
     assert state["step"] == RESUME_STEPS
 
 
 @pytest.mark.slow
-def test_resume_matches_the_uninterrupted_run_exactly_once_the_iterator_draw_is_neutralized(resumed):
-    full, exact = resumed["full"], resumed["exact"]
-    for step in range(RESUME_MID + 1, RESUME_STEPS + 1):
-        for key in ("loss", "loss_ar", "loss_fm", "grdn", "lr"):
-            assert exact[step][key] == full[step][key], (step, key, exact[step], full[step])
-    a, b = weights(resumed["ckpt"]["full"]), weights(resumed["ckpt"]["exact"])
+def test_plain_cli_resume_matches_the_uninterrupted_run_exactly(resumed):
+    """Losses (the FM loss draws noise and time from torch's global RNG) and final weights, bit for bit. In-test
+    mutation: the resumed run with one extra global draw at iterator creation (0.6.1's behaviour) must differ."""
+    a, b = weights(resumed["ckpt"]["full"]), weights(resumed["ckpt"]["plain"])
     assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a), "final weights differ from the uninterrupted run"
-    plain = weights(resumed["ckpt"]["plain"])
-    gap = max((a[k] - plain[k]).abs().max().item() for k in a)
-    print(f"plain CLI resume vs uninterrupted: max |weight diff| after {RESUME_STEPS - RESUME_MID} steps = {gap:.2e}; "
-          f"loss_fm at step {RESUME_MID + 1}: {resumed['plain'][RESUME_MID + 1]['loss_fm']} vs "
-          f"{full[RESUME_MID + 1]['loss_fm']}")
+    assert _same_as_uninterrupted(resumed["full"], resumed["plain"], a, b) == []
+    root = resumed["root"]
+    launcher = root / "train_global_draw.py"
+    launcher.write_text(GLOBAL_DRAW_LAUNCHER)
+    shifted = run_cli([sys.executable, str(launcher), f"--config_path={resumed['mid_config']}", "--resume=true",
+                       f"--output_dir={root / 'shifted'}"], cwd=root)
+    c = weights(root / "shifted" / "checkpoints" / f"{RESUME_STEPS:06d}")
+    diffs = _same_as_uninterrupted(resumed["full"], step_logs(shifted.stdout + shifted.stderr), a, c)
+    assert any("loss_fm" in d for d in diffs) and any(d.startswith("weights") for d in diffs), diffs
 
 
 # ---- DDP ---------------------------------------------------------------------------------------------------
@@ -189,7 +200,7 @@ def test_accelerate_ddp_two_cpu_processes_train_and_save(dataset, tmp_path, monk
         str(launcher), *train_args(dataset, tmp_path / "out", steps, steps),
     ], cwd=tmp_path, timeout=420)
     log = proc.stdout + proc.stderr
-    assert "Effective batch size: 2 x 2 = 4" in log
+    assert "Effective batch size: 2 x 2 dp workers x 1 grad accum = 4" in log
     logs = step_logs(log)
     assert [logs[s]["smpl"] for s in range(1, steps + 1)] == ["4", "8", "12", "16"]  # both ranks' samples
     per_rank = {p.stem: [set(json.loads(line)) for line in p.read_text().splitlines()] for p in spy_dir.iterdir()}
@@ -255,12 +266,13 @@ def local_vlm(tmp_path_factory):
 
 
 def test_bfloat16_dtype_loads_the_vlm_in_bf16_and_trains_and_samples(local_vlm, tmp_path):
-    """dtype=bfloat16: VLM weights in bf16 (the expert stays fp32), with and without autocast (lerobot-train's
-    Accelerator(mixed_precision='bf16') autocasts; lerobot-eval does not unless use_amp); the checkpoint keeps bf16."""
+    """dtype=torch.bfloat16 (LeRobot's base field, `--policy.dtype=bfloat16`): VLM weights stored in bf16 (the
+    expert stays fp32), with and without autocast (`--accelerator.mixed_precision=bf16` autocasts; lerobot-eval
+    does not unless use_amp); the checkpoint keeps bf16."""
     from lerobot_policy_advla import make_advla_pre_post_processors
     from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
-    cfg = tiny_config(vlm_model_name=str(local_vlm), load_vlm_weights=True, dtype="bfloat16", image_size=32)
+    cfg = tiny_config(vlm_model_name=str(local_vlm), load_vlm_weights=True, dtype=torch.bfloat16, image_size=32)
     policy = ADVLAPolicy(cfg)
     assert {p.dtype for p in policy.model.backbone.parameters()} == {torch.bfloat16}
     assert {p.dtype for p in policy.model.expert.parameters()} == {torch.float32}
@@ -282,6 +294,122 @@ def test_bfloat16_dtype_loads_the_vlm_in_bf16_and_trains_and_samples(local_vlm, 
     assert saved["model.backbone.vlm.lm_head.weight"].dtype == torch.bfloat16
     reloaded = ADVLAPolicy.from_pretrained(tmp_path / "ckpt")
     assert torch.equal(reloaded.model.backbone.vlm.lm_head.weight, policy.model.backbone.vlm.lm_head.weight)
+
+
+# Records, per forward, the dtype the VLM's lm_head produced (bf16 under the accelerator's autocast, float32 without).
+LM_HEAD_DTYPE_SPY_LAUNCHER = '''
+import os, sys
+
+from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+_init = ADVLAPolicy.__init__
+
+
+def __init__(self, *args, **kwargs):
+    _init(self, *args, **kwargs)
+
+    def record(module, inputs, output):
+        with open(os.environ["ADVLA_SPY_FILE"], "a") as f:
+            f.write(str(output.dtype) + "\\n")
+
+    self.model.backbone.vlm.lm_head.register_forward_hook(record)
+
+
+ADVLAPolicy.__init__ = __init__
+
+from lerobot.scripts.lerobot_train import main
+
+sys.exit(main())
+'''
+
+
+def without(args: list[str], *prefixes: str) -> list[str]:
+    return [a for a in args if not a.startswith(prefixes)]
+
+
+@pytest.fixture(scope="module")
+def local_vlm_run(local_vlm, dataset, tmp_path_factory):
+    """lerobot-train on a local SmolVLM folder (a copy, so the test may rename it), bf16 autocast through
+    LeRobot 0.7's accelerator flag, lm_head output dtypes recorded by a spy (the call is unchanged)."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("local_vlm_run")
+    vlm = root / "my_vlm"
+    shutil.copytree(local_vlm, vlm)
+    launcher = root / "train_spy.py"
+    launcher.write_text(LM_HEAD_DTYPE_SPY_LAUNCHER)
+    spy = root / "lm_head_dtypes.txt"
+    steps = 2
+    args = without(train_args(dataset, root / "out", steps, steps), "--policy.vlm_model_name", "--policy.tiny_")
+    proc = subprocess.run(
+        [sys.executable, str(launcher), *args, f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=true",
+         "--policy.image_size=32", "--accelerator.mixed_precision=bf16"],
+        cwd=root, env={**os.environ, "HF_HUB_OFFLINE": "1", "ADVLA_SPY_FILE": str(spy)},
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-6000:]
+    return {"root": root, "vlm": vlm, "log": proc.stdout + proc.stderr, "lm_head_dtypes": spy.read_text().split(),
+            "ckpt": root / "out" / "checkpoints" / f"{steps:06d}" / "pretrained_model", "steps": steps}
+
+
+@pytest.mark.slow
+def test_accelerator_bf16_autocasts_advla_forward_and_keeps_float32_weights(local_vlm_run):
+    """`--accelerator.mixed_precision=bf16` (what `--policy.dtype=bfloat16` meant for training before 0.7): the
+    VLM runs in bf16 inside ADVLA's training forward, the weights stay float32 (master weights), losses finite."""
+    logs = step_logs(local_vlm_run["log"])
+    assert sorted(logs) == [1, 2] and all(float(logs[s]["loss"]) < 1e4 for s in logs), local_vlm_run["log"][-3000:]
+    assert local_vlm_run["lm_head_dtypes"] == ["torch.bfloat16"] * local_vlm_run["steps"]
+    train_cfg = json.loads((local_vlm_run["ckpt"] / "train_config.json").read_text())
+    assert train_cfg["accelerator"]["mixed_precision"] == "bf16" and train_cfg["policy"]["dtype"] is None
+    assert {t.dtype for t in load_file(str(local_vlm_run["ckpt"] / "model.safetensors")).values()} == {torch.float32}
+
+
+@pytest.mark.slow
+def test_checkpoint_ships_its_tokenizer_and_tokenizes_without_the_vlm_folder(local_vlm_run, tmp_path):
+    """The tokenizer step saves the tokenizer in the checkpoint (`advla_tokenizer/`, LeRobot 0.7's processor
+    artifacts): moved elsewhere, with the VLM folder it was trained from gone, the checkpoint's processors load
+    and tokenize exactly as before."""
+    import shutil
+
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+    from transformers import AutoTokenizer
+
+    ckpt = local_vlm_run["ckpt"]
+    steps = json.loads((ckpt / "policy_preprocessor.json").read_text())["steps"]
+    entry = next(s for s in steps if s["registry_name"] == "advla_tokenizer_processor")
+    assert entry["artifacts"] == {"tokenizer_dir": "advla_tokenizer"} and entry["config"]["tokenizer_dir"] == "advla_tokenizer"
+    assert (ckpt / "advla_tokenizer" / "tokenizer.json").is_file()
+
+    def tokens(path):
+        pre, _ = make_pre_post_processors(PreTrainedConfig.from_pretrained(path), pretrained_path=str(path))
+        out = pre({k: v for k, v in raw_batch(3, 8).items() if k != "action"})
+        return out[OBS_LANGUAGE_TOKENS], out[OBS_LANGUAGE_ATTENTION_MASK]
+
+    before = tokens(ckpt)
+    moved = tmp_path / "elsewhere" / "pretrained_model"
+    shutil.copytree(ckpt, moved)
+    vlm = local_vlm_run["vlm"]
+    vlm.rename(vlm.with_name("my_vlm_gone"))
+    try:
+        with pytest.raises(OSError):  # the folder the checkpoint names is gone
+            AutoTokenizer.from_pretrained(str(vlm))
+        after = tokens(moved)
+    finally:
+        vlm.with_name("my_vlm_gone").rename(vlm)
+    assert torch.equal(before[0], after[0]) and torch.equal(before[1], after[1])
+    assert (before[1].sum(1) > 10).all()  # real prompts, not empty ones
+
+
+def test_tokenizer_step_ships_no_artifact_for_the_code_built_tiny_tokenizer(tmp_path):
+    from lerobot_policy_advla import make_advla_pre_post_processors
+
+    pre, _ = make_advla_pre_post_processors(tiny_config(), dataset_stats=None)
+    pre.save_pretrained(tmp_path)
+    entry = next(s for s in json.loads((tmp_path / "policy_preprocessor.json").read_text())["steps"]
+                 if s["registry_name"] == "advla_tokenizer_processor")
+    assert "artifacts" not in entry and not (tmp_path / "advla_tokenizer").exists()
+    assert entry["config"] == {"vlm_model_name": "tiny", "max_length": 160, "tokenizer_dir": None, "prepend_bos": False}
 
 
 # ---- LoRA --------------------------------------------------------------------------------------------------
@@ -366,6 +494,137 @@ def test_peft_without_a_checkpoint_is_refused_with_the_fix():
     policy = ADVLAPolicy(tiny_config())
     with pytest.raises(ValueError, match=r"--policy.path=<checkpoint>/pretrained_model"):
         policy.wrap_with_peft(peft_cli_overrides={"method_type": "LORA", "r": 4})  # what lerobot-train calls
+
+
+# ---- EMA, gradient accumulation, FSDP (LeRobot 0.7) -------------------------------------------------------
+
+EMA_DECAY = 0.5
+
+
+@pytest.fixture(scope="module")
+def ema_run(dataset, tmp_path_factory):
+    """3 steps with `--ema.type=constant --ema.decay=0.5`, a checkpoint after every step."""
+    root = tmp_path_factory.mktemp("ema")
+    proc = run_cli([cli("lerobot-train"), *train_args(dataset, root / "out", 3, 1, "--ema.type=constant",
+                                                      f"--ema.decay={EMA_DECAY}")], cwd=root)
+    return {"log": proc.stdout + proc.stderr,
+            "ckpt": {s: root / "out" / "checkpoints" / f"{s:06d}" for s in (1, 2, 3)}}
+
+
+@pytest.mark.slow
+def test_ema_checkpoint_holds_the_average_of_the_live_weights_and_reloads_and_predicts(ema_run):
+    """`pretrained_model_ema` after 3 updates = 0.25 w1 + 0.25 w2 + 0.5 w3 (the first update copies, then
+    decay 0.5) for every ADVLA parameter, which a no-op EMA (= w3) fails; it reloads with
+    ADVLAPolicy.from_pretrained, its own processors drive it, and its chunks differ from the live weights'."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+
+    live = {s: weights(c) for s, c in ema_run["ckpt"].items()}
+    ema_dir = ema_run["ckpt"][3] / "pretrained_model_ema"
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        assert (ema_dir / name).is_file(), name
+    assert (ema_run["ckpt"][3] / "training_state" / "ema_state.safetensors").is_file()  # what --resume restores
+    ema = load_file(str(ema_dir / "model.safetensors"))
+    assert ema.keys() == live[3].keys()
+    expected = {k: 0.25 * live[1][k] + 0.25 * live[2][k] + 0.5 * live[3][k] for k in ema}
+    worst = max((ema[k] - expected[k]).abs().max().item() for k in ema)
+    assert worst < 1e-6, f"EMA weights are not the 0.5-decay average of the live ones: max |diff| {worst:.2e}"
+    moved = [k for k in ema if not torch.equal(live[3][k], live[2][k])]
+    assert len(moved) > len(ema) // 2 and all(not torch.equal(ema[k], live[3][k]) for k in moved)
+    torch.testing.assert_close(load_file(str(ema_run["ckpt"][1] / "pretrained_model_ema" / "model.safetensors")),
+                               live[1], rtol=0, atol=0)  # the first update is a copy
+
+    policy = ADVLAPolicy.from_pretrained(ema_dir)
+    pre, post = make_pre_post_processors(PreTrainedConfig.from_pretrained(ema_dir), pretrained_path=str(ema_dir))
+    obs = {k: v for k, v in raw_batch(1, 8).items() if k != "action"}
+
+    def chunk(p):
+        torch.manual_seed(0)  # the same draft noise for both
+        return post(p.predict_action_chunk(pre(obs)))
+
+    ema_chunk = chunk(policy)
+    assert ema_chunk.shape == (1, 8, 4) and torch.isfinite(ema_chunk).all()
+    assert not torch.equal(ema_chunk, chunk(ADVLAPolicy.from_pretrained(ema_run["ckpt"][3] / "pretrained_model")))
+
+
+# Saves, at every optimizer update, the gradients lerobot-train is about to clip (before clipping; a spy).
+GRAD_SPY_LAUNCHER = '''
+import os, sys
+
+import torch
+from accelerate import Accelerator
+
+_clip = Accelerator.clip_grad_norm_
+_grads = []
+
+
+def clip_grad_norm_(self, parameters, *args, **kwargs):
+    parameters = list(parameters)
+    _grads.append([None if p.grad is None else p.grad.detach().clone() for p in parameters])
+    torch.save(_grads, os.environ["ADVLA_GRAD_SPY"])
+    return _clip(self, parameters, *args, **kwargs)
+
+
+Accelerator.clip_grad_norm_ = clip_grad_norm_
+
+from lerobot.scripts.lerobot_train import main
+
+sys.exit(main())
+'''
+
+
+@pytest.fixture(scope="module")
+def accumulated(dataset, tmp_path_factory):
+    """The same 2 micro-batches of 2 at learning rate 0 (the weights never move, AdamW's step is lr * ...), once
+    as one update with `--accelerator.gradient_accumulation.steps=2`, once as two plain updates."""
+    root = tmp_path_factory.mktemp("accum")
+    launcher = root / "train_grad_spy.py"
+    launcher.write_text(GRAD_SPY_LAUNCHER)
+    out = {}
+    for name, extra in (("accum", ["--accelerator.gradient_accumulation.steps=2"]), ("plain", [])):
+        args = without(train_args(dataset, root / name, 2, 2), "--policy.optimizer_lr", "--policy.scheduler_warmup")
+        proc = subprocess.run(  # warmup scaled to 6 of 2 steps: no cosine phase (it divides by the peak lr)
+            [sys.executable, str(launcher), *args, "--policy.optimizer_lr=0", "--policy.scheduler_warmup_steps=300",
+             "--policy.scheduler_decay_steps=100", *extra], cwd=root, env={**os.environ, "HF_HUB_OFFLINE": "1", "ADVLA_GRAD_SPY": str(root / f"{name}.pt")},
+            capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-6000:]
+        out[name] = {"log": proc.stdout + proc.stderr, "grads": torch.load(root / f"{name}.pt")}
+    return out
+
+
+@pytest.mark.slow
+def test_gradient_accumulation_update_is_the_mean_of_its_micro_batch_gradients(accumulated):
+    """One accumulated update over micro-batches b1, b2 = (grad L(b1) + grad L(b2)) / 2, for every parameter: the
+    same batches and the same flow-matching noise (torch's global RNG is drawn in the same order), so ADVLA
+    keeps no state between micro-batches that would change a gradient. A policy that cleared or rescaled the
+    gradients between forwards fails. (This is not the gradient of one batch of 4: L_AR is a mean over the
+    batch's action tokens, so micro-batches with different token counts weigh tokens differently.)"""
+    acc, plain = accumulated["accum"], accumulated["plain"]
+    assert "Effective batch size: 2 x 1 dp workers x 2 grad accum = 4" in acc["log"]
+    assert len(acc["grads"]) == 1 and len(plain["grads"]) == 2  # one optimizer update vs two
+    (g,), (g1, g2) = acc["grads"], plain["grads"]
+    assert len(g) == len(g1) == len(g2) and all(t is not None for t in g)
+    for a, b1, b2 in zip(g, g1, g2, strict=True):
+        torch.testing.assert_close(a, (b1 + b2) / 2, rtol=1e-5, atol=1e-7)
+    assert any(not torch.allclose(b1, b2) for b1, b2 in zip(g1, g2, strict=True))  # two different micro-batches
+
+
+@pytest.mark.slow
+def test_fsdp_on_cpu_is_refused_by_accelerate_as_documented(dataset, tmp_path):
+    """FSDP2 needs an accelerator device (docs/training.md gives the GPU command); this pins why a CPU run
+    cannot test it. When accelerate starts sharding on CPU this fails: then test FSDP here."""
+    proc = subprocess.run([
+        cli("accelerate"), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1",
+        "--main_process_port", str(_free_port()), "--mixed_precision", "no", "--dynamo_backend", "no",
+        cli("lerobot-train"), *train_args(dataset, tmp_path / "out", 2, 2), "--parallelism.dp_shard=2",
+        "--accelerator.init_process_group.backend=gloo",
+        '--accelerator.fsdp.wrap_modules=["LlamaDecoderLayer","SmolVLMEncoderLayer","ExpertBlock"]',
+    ], cwd=tmp_path, env={**os.environ, "HF_HUB_OFFLINE": "1"}, capture_output=True, text=True, timeout=420)
+    assert proc.returncode != 0
+    assert ("ParallelismConfig is only compatible DistributedType.FSDP (version 2) or DistributedType.Multi{Device} "
+            "or DistributedType.DEEPSPEED, but got DistributedType.MULTI_CPU") in proc.stdout + proc.stderr
 
 
 # ---- expert learning rate -------------------------------------------------------------------------------
