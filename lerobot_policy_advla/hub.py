@@ -22,17 +22,17 @@ module attribute by `generate_model_card` below, which:
     Training Dataset, Training Configuration, How to Get Started, Citation), then adds ADVLA's own content: the
     plugin's install line and the method (before LeRobot's "Model Details"), and before its "How to Get Started"
     the base VLM, the training loss `L_AR + lambda * L_FM`, the drafter, the draft/verify settings and inference
-    modes, and the exact train and eval commands. Metadata: LeRobot's, plus the tag `vision-language-action` and,
+    modes, and the exact train, eval and rollout commands. Metadata: LeRobot's, plus the tag `vision-language-action` and,
     where LeRobot names no `base_model` (it only names a `--policy.path` the Hub confirms), the VLM whose
     pretrained weights were loaded (`base_model_id`).
-`install()` is idempotent (it wraps LeRobot's function once, however often the plugin is imported) and
-`uninstall()` restores it.
+`install()` is idempotent: it wraps LeRobot's function once, however often the plugin is imported.
 
 Network: LeRobot's function ends with `ModelCard.validate()`, a POST to huggingface.co/api/validate-yaml (and,
 for a `--policy.path` that is no local folder, a `model_info` lookup unless offline); the extended ADVLA card is
 validated the same way, so an ADVLA push makes two validation POSTs. Nothing else here touches the network.
 
-Heavy imports (huggingface_hub, draccus, lerobot configs) are local to the functions.
+`install()` imports `lerobot.common.train_utils` (lerobot-train has loaded it already); the other heavy imports
+(huggingface_hub, draccus, jinja2, lerobot configs) are local to the functions.
 """
 
 from __future__ import annotations
@@ -346,14 +346,6 @@ def install() -> None:
     _LEROBOT_GENERATE_MODEL_CARD = train_utils.generate_model_card
     generate_model_card._advla_wraps = _LEROBOT_GENERATE_MODEL_CARD
     train_utils.generate_model_card = generate_model_card
-
-
-def uninstall() -> None:
-    """Put LeRobot's own `generate_model_card` back (tests; a no-op when not installed)."""
-    train_utils = _train_utils()
-    original = getattr(train_utils.generate_model_card, "_advla_wraps", None)
-    if original is not None:
-        train_utils.generate_model_card = original
 
 
 ADVLA_HEAD_TEMPLATE = """\
