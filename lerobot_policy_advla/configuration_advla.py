@@ -117,8 +117,8 @@ class ADVLAConfig(PreTrainedConfig):
             first chunk by the verifier (argmin), every later one the draft nearest the previous chunk's
             unexecuted steps, `verifier.coherence_distances`, with no verify pass; needs n_action_steps <
             chunk_size; the policy remembers the tail between `select_action` calls until `reset()`; an RTC
-            engine calls `predict_action_chunk` directly, so there every chunk is verified as argmin and RTC's
-            own guidance keeps the chunks consistent).
+            engine or server hands it to `predict_action_chunk` as `prev_chunk_left_over`, which coherent reads;
+            plain served chunks are refused, `ADVLAPolicy.serving_refusals`).
         selection_k: K for ``kth`` (1 = argmin).
         verify_score: How the verify pass's token log-probabilities become a draft's score: ``mean`` (the
             paper: mean log-probability over the full vocabulary, perplexity = exp(-score)), ``sum`` (the
