@@ -37,7 +37,8 @@ TASKS = ["pick up the red cube",
          "open the top drawer of the cabinet, then take the green bowl from the table and put it inside the drawer"]
 pytestmark = pytest.mark.slow  # heavy tier: the first conversion takes minutes, each load of the 0.6 GB folder ~10 s
 
-PPL_RATIO = 20  # pretrained vs random-init perplexity on the instructions: measured ~ 1,000x (see the test)
+PPL_RATIO = 20  # pretrained vs random-init perplexity on the instructions: measured 740x (60.5 vs 44,725)
+MAX_PRETRAINED_PPL = 1000  # the pretrained LM's perplexity on the instructions is below this (measured 60.5)
 KV_RTOL = 1e-4  # cached vs transformers' forward, per token, relative to the spread of the token log-probs
 MUTATION_MARGIN = 100  # a mutated cached path must miss the reference by >= this many tolerances
 
@@ -169,7 +170,7 @@ def test_pretrained_lm_reads_advlas_prompt_far_better_than_a_random_init(pretrai
     print(f"instruction perplexity over {n} tokens: pretrained {ppl:.1f}, random init {ppl_random:.0f} "
           f"({ppl_random / ppl:.0f}x)")
     assert ppl * PPL_RATIO < ppl_random, f"pretrained {ppl:.1f} vs random init {ppl_random:.1f}"
-    assert ppl < 1000, f"the pretrained LM finds the instructions implausible: perplexity {ppl:.1f}"
+    assert ppl < MAX_PRETRAINED_PPL, f"the pretrained LM finds the instructions implausible: perplexity {ppl:.1f}"
 
 
 # ---- (b) ADVLA's cached verify == transformers' own forward on those weights ---------------------------------
@@ -256,8 +257,10 @@ def test_cached_verify_equals_transformers_smolvlm_forward_on_pretrained_weights
 def test_lerobot_train_starts_from_the_pretrained_folder(pretrained_smolvlm, pretrained_policy, tmp_path):
     """`lerobot-train --policy.vlm_model_name=<folder> --policy.load_vlm_weights=true`, 2 steps: finite losses, and
     the saved checkpoint (loaded back with `from_pretrained`, which builds the VLM from its config and loads the
-    checkpoint's own weights) still reads the instructions as the pretrained LM does (perplexity within 1.5x of
-    the folder's; a random init is ~1,000x higher): the CLI's load path carried the real weights into training."""
+    checkpoint's own weights) still reads the instructions as the pretrained LM does: perplexity below
+    MAX_PRETRAINED_PPL (a random init: ~45,000) and within 1.5x of the folder's. The CLI's load path carried the
+    real weights into training. (The absolute bound matters: with the weights ignored everywhere, the folder's
+    policy is a random init too and the ratio alone passes.)"""
     from helpers import cli, run_cli, write_dataset
 
     dataset = write_dataset(tmp_path / "ds", n_episodes=2, episode_len=16)
@@ -280,4 +283,6 @@ def test_lerobot_train_starts_from_the_pretrained_folder(pretrained_smolvlm, pre
     ppl, _ = _instruction_perplexity(pretrained_policy, batch)
     ppl_trained, _ = _instruction_perplexity(trained, batch)
     print(f"lerobot-train losses {losses}; instruction perplexity {ppl:.1f} -> {ppl_trained:.1f} after {steps} steps")
-    assert ppl_trained < 1.5 * ppl, f"the trained checkpoint reads the instructions at perplexity {ppl_trained:.1f}"
+    assert ppl_trained < MAX_PRETRAINED_PPL and ppl_trained < 1.5 * ppl, (
+        f"the trained checkpoint reads the instructions at perplexity {ppl_trained:.1f} (the folder's policy: "
+        f"{ppl:.1f}, expected < {MAX_PRETRAINED_PPL}): lerobot-train did not start from the pretrained weights")
