@@ -277,9 +277,9 @@ def test_data_loading_smoke(tmp_path):
     _check_machine(res["machine"])
     rows, checks = res["rows"], res["checks"]
     assert set(rows) == set(data_loading.VARIANTS) and res["training"] is None
-    assert checks["same_keys"] and checks["column_query_identical"]
-    # stock LeRobot 0.6.1: the current frame + the 4 action rows, read whole; column query: 1; video: no PNG
-    assert [rows[v]["png_decodes_per_sample"] for v in data_loading.VARIANTS] == [5, 1, 0]
+    assert checks["same_keys"] and checks["equal_to_reference_decode"] == {"image": True}, checks
+    # LeRobot 0.7: the current frame only (0.6.1 also decoded the 4 action rows' images); video: no PNG
+    assert [rows[v]["png_decodes_per_sample"] for v in data_loading.VARIANTS] == [1, 0]
     for name, ratio in res["ratios"].items():
         assert ratio == pytest.approx(rows[name.split(" / ")[0]]["samples_per_s"] / rows["image"]["samples_per_s"])
 
