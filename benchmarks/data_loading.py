@@ -240,7 +240,7 @@ def reference_items(root: Path, indices: list[int], delta_indices: dict[str, lis
             item[f"{key}_is_pad"] = torch.tensor([not start <= w < end for w in wanted])
         for key in camera_keys:
             if key not in delta_indices:
-                pixels = np.asarray(Image.open(io.BytesIO(row[key]["bytes"])).convert("RGB"))
+                pixels = np.array(Image.open(io.BytesIO(row[key]["bytes"])).convert("RGB"))  # a writable copy
                 item[key] = torch.from_numpy(pixels).permute(2, 0, 1).float().div(255)
         items.append(item)
     return items
