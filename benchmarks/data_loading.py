@@ -264,13 +264,15 @@ def check_items(datasets: dict, roots: dict[str, Path], indices: list[int]) -> d
                 value = torch.as_tensor(items[name][k])
                 if k not in camera_keys:
                     value = value.to(expected.dtype)
-                if not (value.dtype == expected.dtype and value.shape == expected.shape and torch.equal(value, expected)):
+                same = value.dtype == expected.dtype and value.shape == expected.shape
+                if not (same and torch.equal(value, expected)):
                     exact[name] = False
                     mismatches.append(f"{name}:{i}:{k}")
         for k in camera_keys:  # return_uint8: video frames come as uint8, PNG images as float in [0, 1]
             video = items["video"][k].float() / (255.0 if items["video"][k].dtype == torch.uint8 else 1.0)
             diff = (video - items["image"][k].float()).abs() * 255
-            pixel_error, abs_sum, count = max(pixel_error, float(diff.max())), abs_sum + float(diff.sum()), count + diff.numel()
+            pixel_error = max(pixel_error, float(diff.max()))
+            abs_sum, count = abs_sum + float(diff.sum()), count + diff.numel()
     return {"same_keys": same_keys, "equal_to_reference_decode": exact, "mismatches": mismatches[:20],
             "reference_keys": sorted(references[0]) if references else [],
             "video_pixel_error": pixel_error, "video_pixel_mean_abs_error": abs_sum / max(count, 1),
@@ -312,7 +314,8 @@ def run(args) -> dict:
         timings = common.interleaved_timings(pulls, reps=args.reps, warmup=args.warmup, device=torch.device("cpu"))
         timing_s = time.perf_counter() - t0
         frames = n
-        training = train_throughput(roots, repo_id, args.train_steps, args.train_rounds, tmp) if args.train_steps else None
+        training = (train_throughput(roots, repo_id, args.train_steps, args.train_rounds, tmp)
+                    if args.train_steps else None)
     info["load_avg_1min_wait"] = load
     common.finish_machine_info(info)
     samples_per_call = args.batch_size * args.batches

@@ -22,9 +22,9 @@ module attribute by `generate_model_card` below, which:
     Training Dataset, Training Configuration, How to Get Started, Citation), then adds ADVLA's own content: the
     plugin's install line and the method (before LeRobot's "Model Details"), and before its "How to Get Started"
     the base VLM, the training loss `L_AR + lambda * L_FM`, the drafter, the draft/verify settings and inference
-    modes, and the exact train, eval and rollout commands. Metadata: LeRobot's, plus the tag `vision-language-action` and,
-    where LeRobot names no `base_model` (it only names a `--policy.path` the Hub confirms), the VLM whose
-    pretrained weights were loaded (`base_model_id`).
+    modes, and the exact train, eval and rollout commands. Metadata: LeRobot's, plus the tag
+    `vision-language-action` and, where LeRobot names no `base_model` (it only names a `--policy.path` the Hub
+    confirms), the VLM whose pretrained weights were loaded (`base_model_id`).
 `install()` is idempotent: it wraps LeRobot's function once, however often the plugin is imported.
 
 Network: LeRobot's function ends with `ModelCard.validate()`, a POST to huggingface.co/api/validate-yaml (and,

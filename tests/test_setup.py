@@ -108,7 +108,8 @@ def test_readme_install_lines_name_extras_that_exist():
     named = re.findall(r"lerobot_policy_advla\[([\w,-]+)\]", (ROOT / "README.md").read_text())
     assert named, "the README shows no install line with an extra"
     unknown = sorted({e for group in named for e in group.split(",")} - extras)
-    assert not unknown, f"README installs extras {unknown} that pyproject.toml does not define (it has {sorted(extras)})"
+    assert not unknown, (f"README installs extras {unknown} that pyproject.toml does not define "
+                         f"(it has {sorted(extras)}): fix the README's install line")
 
 
 def test_lerobots_torchcodec_fallback_warning_is_short_without_a_traceback():
