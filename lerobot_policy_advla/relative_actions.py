@@ -30,10 +30,10 @@ State hand-over mirrors LeRobot's `RelativeActionsProcessorStep` / `AbsoluteActi
 raw state of every observation it sees, and the post step reads it through its `relative_step`
 reference. Subclassing means LeRobot's `make_pre_post_processors(pretrained_path=...)` re-wires that
 reference after a reload (`_reconnect_relative_absolute_steps` matches by isinstance). One departure:
-LeRobot's post step always uses the *latest* cached state, which is wrong for per-step actions popped
-from a queue after the observation changed (LeRobot says so in `rollout/inference/sync.py`). With
-`n_action_steps` set, `ChunkAbsoluteActionsStep` latches the state at the first action of every chunk
-and keeps it for the chunk's `n_action_steps` actions.
+LeRobot's post step uses the *latest* cached state unless a caller binds the policy's action queue to it
+(LeRobot 0.7's `bind_relative_anchor`), which is wrong for per-step actions popped from a queue after the
+observation changed. With `n_action_steps` set, `ChunkAbsoluteActionsStep` latches the state at the first
+action of every chunk and keeps it for the chunk's `n_action_steps` actions, whoever calls it.
 
 LeRobot's own helpers for its additive relative actions (`to_relative_actions`, the RTC prefix
 re-anchoring in `lerobot.policies.rtc.reanchor_relative_rtc_prefix`) would silently apply plain
