@@ -120,6 +120,18 @@ def test_default_task_and_prompt_cap_overrides_on_a_checkpoint_reach_its_process
     assert prompt["config"]["default_task"] == task
 
 
+def test_a_fresh_lerobot_train_prints_no_warning_that_the_pins_cause(trained):
+    """The session checkpoint's lerobot-train log (a fresh CLI start). On LeRobot 0.6.1's transformers 5.5 every
+    start printed PEFT's "Support for Transformers < 5.6 is deprecated"; on 5.22 it must not. The one warning
+    allowed is TorchCodec's on a machine without FFmpeg's shared libraries (the system's, not a pin: decoding
+    falls back to pyav)."""
+    log = trained["log"]
+    assert "Support for Transformers" not in log
+    warnings = [line for line in log.splitlines() if re.search(r"warn|deprecat", line, re.IGNORECASE)]
+    allowed = ("TorchCodec could not load the FFmpeg libraries", "'torchcodec' is installed but cannot decode videos")
+    assert [w for w in warnings if not any(a in w for a in allowed)] == [], warnings
+
+
 def test_plugin_is_discovered_in_a_fresh_interpreter():
     code = """
 import sys
