@@ -338,15 +338,17 @@ def test_held_out_episodes_come_from_train_config(checkpoints):
 @pytest.fixture(scope="module")
 def metaworld_checkpoint(tmp_path_factory):
     pytest.importorskip("metaworld")
+    import sim_success
     from lerobot.configs import FeatureType
-    from lerobot.envs.configs import MetaworldEnv
     from lerobot.envs.utils import env_to_policy_features
     from lerobot.policies.factory import make_policy_config, make_pre_post_processors
 
     from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
     out = tmp_path_factory.mktemp("mw_ckpt")
-    features = env_to_policy_features(MetaworldEnv(task="button-press-topdown-v3"))
+    env_cfg, vec_env = sim_success.make_vec_env("button-press-topdown-v3", 1, "default")  # features from the sim
+    vec_env.close()
+    features = env_to_policy_features(env_cfg)
     cfg = make_policy_config(
         "advla", device="cpu",
         input_features={k: v for k, v in features.items() if v.type is not FeatureType.ACTION},
