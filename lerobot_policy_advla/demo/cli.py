@@ -8,9 +8,10 @@
    the policy's held-out chunk error against the best constant action (demo/heldout.py);
 5. write `report.md`, `report.json` and `report.png`, with the exact commands to reproduce every step.
 
-The default run takes about 21 minutes on an idle 2-core CPU (measured 21.2 min with the cameras recorded as
-video: recording 6.6, training 11.0, evaluations 3.4) and solves the task (5/5 in both modes in the committed
-report of that run, docs/demo_report). `advla-demo --quick` (5 min on an idle 2-core CPU, 13
+The default run takes about 49 minutes on a shared 2-core CPU (measured 49.3 min with LeRobot 0.7.1 at a load
+average of ~9, the cameras recorded as video: recording 33.3, training 13.8, evaluations 1.9; on the idle box
+LeRobot 0.6.1's run took 21.2) and solves the task (5/5 in both modes in the committed report of that run,
+docs/demo_report). `advla-demo --quick` (5 min on an idle 2-core CPU, 13
 under load) is the smoke run CI does: it shows the pipeline runs end to end and how far 150 training steps get
 on held-out chunks, but it is too short to solve the task (0% success is its expected result).
 """
