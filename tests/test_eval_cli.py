@@ -352,7 +352,7 @@ def test_feature_mismatches_fail_with_clear_messages(ckpts, pusht_described, pus
         select_action(loaded, pusht_observation)
     msg = str(err.value)
     assert "Missing camera(s) ['observation.images.wrist']" in msg and "'observation.images.front']" in msg
-    assert "no other camera to map" in msg and not msg.startswith("'")  # prints as text, not as a repr
+    assert "no other camera to map" in msg and msg == err.value.args[0]  # prints as text, not as KeyError's repr
 
     # other camera keys and no --rename_map: LeRobot's checks name the flag (admission, then make_policy's own)
     with pytest.raises(ValueError, match=r"missing from the simulator \(check --rename_map\): observation.images.front"):
