@@ -1,12 +1,13 @@
-"""`advla-widen-stats`: write ADVLA's quantile widening into a dataset's `meta/stats.json` before fine-tuning.
+"""`advla-widen-stats`: write ADVLA's quantile widening into a dataset's `meta/stats.json`.
 
-Why: LeRobot aggregates a dataset's quantiles as the frame-weighted mean of per-episode quantiles, so a dimension
-that is constant within each episode but differs between episodes (a gripper open in one task, closed in another)
-gets q01 == q99. ADVLA's own processors widen such ranges to min/max (`processor_advla.widen_degenerate_quantiles`)
-when a policy is trained from scratch, but `lerobot-train --policy.path=<checkpoint>` (fine-tuning, not
-`--resume`) replaces the checkpoint's normalization stats by the dataset's raw `meta/stats.json`, and the
-collapsed range comes back: normalized actions ~1e8, which ADVLA's training step refuses. Run this once on the
-dataset (it keeps the original as `meta/stats.json.orig`), then fine-tune as usual.
+Why: LeRobot 0.6.1 aggregated a dataset's quantiles as the frame-weighted mean of per-episode quantiles, so a
+dimension that is constant within each episode but differs between episodes (a gripper open in one task, closed
+in another) got q01 == q99 in the `stats.json` it wrote (LeRobot 0.7 aggregates such data correctly). ADVLA's
+processors widen such ranges to min/max wherever they receive stats (`processor_advla.widen_degenerate_quantiles`):
+a fresh policy's, and, through `make_advla_pre_post_processors_from_pretrained`, the dataset stats that
+`lerobot-train --policy.path=<checkpoint>` (fine-tuning) hands to a checkpoint's normalizer. This tool writes the
+same widening into the file itself, for other tools that read it (it keeps the original as
+`meta/stats.json.orig`).
 
     advla-widen-stats --dataset-root ~/.cache/huggingface/lerobot/you/your_data --policy-path <ckpt>/pretrained_model
 """

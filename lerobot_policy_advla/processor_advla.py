@@ -283,10 +283,11 @@ logger = logging.getLogger(__name__)
 def widen_degenerate_quantiles(stats: dict | None, config: ADVLAConfig) -> dict | None:
     """Stats whose quantile range collapsed to a point on a dimension that does vary get min/max there instead.
 
-    LeRobot aggregates a dataset's quantiles as the frame-weighted mean of per-episode quantiles. A dimension
-    that is constant within each episode but differs between episodes (a gripper held open in one task and
-    closed in another) then gets q01 == q99 (e.g. both 0.22 for episodes at -1 and +1), and the quantile
-    normalizer divides by its 1e-8 epsilon: the values become ~1e8, training losses ~1e15, silently. For such
+    LeRobot 0.6.1 aggregated a dataset's quantiles as the frame-weighted mean of per-episode quantiles (0.7
+    aggregates them correctly, but stats.json files written by 0.6.1 keep the old values). A dimension that is
+    constant within each episode but differs between episodes (a gripper held open in one task and closed in
+    another) then gets q01 == q99 (e.g. both 0.22 for episodes at -1 and +1), and the quantile normalizer
+    divides by its 1e-8 epsilon: the values become ~1e8, training losses ~1e15, silently. For such
     dimensions (quantile range <= 1e-6 while max - min > 1e-6) the range is taken from min/max, with one warning
     line; a dimension that is truly constant (min == max) is left as it is. Returns a new dict (or None).
     """
@@ -306,9 +307,9 @@ def widen_degenerate_quantiles(stats: dict | None, config: ADVLAConfig) -> dict 
             continue
         dims = np.flatnonzero(bad).tolist()
         logger.warning(
-            "%s: %s..%s collapse to one value on dimension(s) %s although the data spans min..max there (LeRobot "
-            "averages per-episode quantiles; a dimension constant per episode does this); normalizing those "
-            "dimension(s) by min/max instead.", key, keys[0], keys[1], dims,
+            "%s: %s..%s collapse to one value on dimension(s) %s although the data spans min..max there (stats "
+            "written by LeRobot 0.6.1, which averaged per-episode quantiles: a dimension constant per episode "
+            "does this); normalizing those dimension(s) by min/max instead.", key, keys[0], keys[1], dims,
         )
         fixed = dict(s)
         for k, replacement in zip(keys, (mn, mx), strict=True):

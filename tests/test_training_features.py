@@ -211,7 +211,7 @@ def test_accelerate_ddp_two_cpu_processes_train_and_save(dataset, tmp_path, monk
                          r"not find any unused parameters", log), f"rank {rank}: no unused-parameter report"
     ckpt = tmp_path / "out" / "checkpoints" / f"{steps:06d}"
     state = json.loads((ckpt / "training_state" / "training_step.json").read_text())
-    assert (state["step"], state["num_processes"]) == (steps, 2)
+    assert (state["step"], state["dp_world_size"]) == (steps, 2)
     policy = ADVLAPolicy.from_pretrained(ckpt / "pretrained_model")  # unwrapped: no `module.` prefix
     assert set(weights(ckpt)) == set(policy.state_dict())
 
