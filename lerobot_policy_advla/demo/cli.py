@@ -220,7 +220,8 @@ def what_this_run_shows(result: dict, quick: bool) -> list[str]:
             "(recording, `lerobot-train`, `lerobot-eval` in both inference modes on the same weights, the "
             "verifier analysis). It cannot show task success: the policy is far too short-trained to solve the "
             f"task, so its success rates (here {rates}) are expected to be 0% and say nothing about adv vs "
-            f"diffusion. The default run (`advla-demo`, {DemoPlan().steps} steps, about 21 min) is the one that "
+            f"diffusion. The default run (`advla-demo`, {DemoPlan().steps} steps, 21 min on an idle 2-core CPU, 49 on a "
+            "shared one) is the one that "
             "measures success (5/5 in both modes in docs/demo_report/report.md).",
             "",
             f"What {plan['steps']} steps do learn: {describe(result['heldout'])}.",
