@@ -408,11 +408,11 @@ def test_lerobot_train_with_both_drafters_logs_a_falling_loss_mdm(tmp_path):
 def test_lerobot_eval_switches_the_drafter_and_refuses_masked_for_a_flow_checkpoint(tmp_path):
     """`lerobot-eval --policy.drafter=masked` on a `both` checkpoint runs (PushT, 4 steps); on a `flow` checkpoint
     it stops before any episode with the error that says why."""
-    from lerobot.envs.configs import PushtEnv
+    from lerobot.envs.configs import PushtEnvConfig
     from test_eval_cli import (PUSHT_STATS, PUSHT_TASK, env_features, logged_policy_config, pusht_env, run_eval,
                                run_eval_expecting_failure, write_checkpoint)
 
-    features = env_features(PushtEnv())
+    features = env_features(PushtEnvConfig())
     both = write_checkpoint(tmp_path / "both", features, PUSHT_STATS, default_task=PUSHT_TASK, drafter="both",
                             mdm_steps=2, mdm_num_bins=32)
     info, log = run_eval(both, tmp_path / "eval_masked", pusht_env(4), "--policy.drafter=masked")
