@@ -376,10 +376,13 @@ def test_bad_masked_drafter_values_name_the_field(field, value, expected):
     assert expected in msg and repr(value) in msg, msg
 
 
-def test_hub_card_lists_the_drafter():
+def test_hub_card_lists_the_drafter(monkeypatch):
+    from huggingface_hub import ModelCard
+
     from lerobot_policy_advla.hub import draft_verify_settings, generate_model_card
 
-    text = str(generate_model_card(tiny_config(drafter="both", mdm_steps=12), None))
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)  # the network: a Hub POST
+    text = str(generate_model_card(tiny_config(drafter="both", mdm_steps=12)))
     assert "**Drafter:** `both`" in text and "+ 1.0 * L_MDM" in text
     assert "| `drafter` | `both` |" in text and "| `mdm_steps` | `12` |" in text
     flow = draft_verify_settings(tiny_config())

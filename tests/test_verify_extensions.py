@@ -306,12 +306,14 @@ def test_lerobot_train_adds_and_trains_a_head_on_a_checkpoint(tmp_path, tiny_che
     assert all(torch.equal(saved[k], v) for k, v in source.items())
 
 
-def test_hub_card_lists_the_head_and_its_loss():
+def test_hub_card_lists_the_head_and_its_loss(monkeypatch):
+    from huggingface_hub import ModelCard
+
     from lerobot_policy_advla.hub import generate_model_card
 
-    text = str(generate_model_card(tiny_config(verify_head="value", verify_head_loss_weight=0.5, verify_rounds=2),
-                                   "someone/data", tags=[]))
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)  # the network: a Hub POST
+    text = str(generate_model_card(tiny_config(verify_head="value", verify_head_loss_weight=0.5, verify_rounds=2)))
     assert "| `verify_head` | `value` |" in text and "| `verify_rounds` | `2` |" in text
     assert "+ 0.5 * L_head" in text
-    plain = str(generate_model_card(tiny_config(), "someone/data", tags=[]))
+    plain = str(generate_model_card(tiny_config()))
     assert "L_head" not in plain and "| `verify_head` | `none` |" in plain
