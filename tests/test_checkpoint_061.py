@@ -51,11 +51,9 @@ patched this module or the loaded policy):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import shutil
-import zlib
 from pathlib import Path
 
 import pytest
@@ -63,26 +61,13 @@ import torch
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "ckpt_061"
 CKPT = FIXTURE / "pretrained_model"
-PLACEHOLDER = "@VLM_DIR@"
+# The generator's own builders (batch, noise, weight rule, records): the test rebuilds the fixture's inputs with the
+# very code that wrote it (stdlib + torch only at import), and compares them with the stored copies.
+from fixtures.make_ckpt_061 import (  # noqa: E402
+    CAMERAS, CASES, FAMILIES, MASKED_SEED, PLACEHOLDER, QWEN_VOCAB_FAMILIES, flow_noise, raw_batch,
+    regenerated_tensor, tensor_record, vocab_hashes,
+)
 
-# ---- copies of the generator's builders (tests/fixtures/make_ckpt_061.py); the fixture's copies are compared ----
-CAMERAS = {"observation.images.front": (3, 48, 64), "observation.images.wrist": (3, 32, 32)}
-STATE_DIM = ACTION_DIM = 4
-BATCH_SEED, NOISE_SEED, MASKED_SEED = 20610, 20611, 20612
-TASKS = ["pick up the red cube", "press the blue button on the left side of the table, then close the drawer"]
-NUM_DRAFTS, CHUNK = 4, 8
-GAIN, LM_HEAD_GAIN, BIAS_STD, GAIN_STD = 1.5, 4.0, 0.1, 0.1
-FAMILIES = ("smolvlm", "qwen2_5_vl", "paligemma", "internvl")
-QWEN_VOCAB_FAMILIES = ("qwen2_5_vl", "internvl")
-CASES = {
-    "adv_flow": dict(drafter="flow", inference_mode="adv", selection="argmin"),
-    "adv_masked": dict(drafter="masked", inference_mode="adv", selection="argmin"),
-    "adv_both": dict(drafter="both", inference_mode="adv", selection="argmin"),
-    "adv_both_coherent": dict(drafter="both", inference_mode="adv", selection="coherent"),
-    "diffusion_flow": dict(drafter="flow", inference_mode="diffusion", selection="argmin"),
-    "diffusion_masked": dict(drafter="masked", inference_mode="diffusion", selection="argmin"),
-    "ar": dict(drafter="flow", inference_mode="ar", selection="argmin"),
-}
 MODEL_FIELDS = ("drafts", "scores", "chosen", "margin", "confidence", "valid", "fallback", "coherence")
 # 0.6.1 state-dict name fragment -> its 0.7.1 name. transformers 5.6 flattened SigLIP's vision tower
 # (`SiglipVisionModel` lost its `vision_model` level: PaliGemma's `vlm.model.vision_tower.vision_model.*` is now
@@ -101,41 +86,14 @@ def renamed(key: str) -> str:
     return key
 
 
-def raw_batch() -> dict:
-    g = torch.Generator().manual_seed(BATCH_SEED)
-    batch = {k: torch.rand(2, *s, generator=g) for k, s in CAMERAS.items()}
-    batch["observation.state"] = torch.rand(2, STATE_DIM, generator=g) * 2 - 1
-    batch["task"] = list(TASKS)
-    return batch
 
 
-def flow_noise() -> torch.Tensor:
-    return torch.randn(2, NUM_DRAFTS, CHUNK, ACTION_DIM, generator=torch.Generator().manual_seed(NOISE_SEED))
 
 
-def regenerated_tensor(key: str, shape, dtype: torch.dtype) -> torch.Tensor:
-    g = torch.Generator().manual_seed(zlib.crc32(key.encode()))
-    z = torch.randn(tuple(shape), generator=g, dtype=torch.float32)
-    if len(shape) <= 1:
-        x = BIAS_STD * z if "bias" in key.rsplit(".", 1)[-1] else 1.0 + GAIN_STD * z
-    else:
-        fan_in = math.prod(shape[1:])
-        x = z * ((LM_HEAD_GAIN if key.endswith("lm_head.weight") else GAIN) / math.sqrt(fan_in))
-    return x.to(dtype)
 
 
-def tensor_record(t: torch.Tensor) -> dict:
-    d = t.detach().double()
-    return {"shape": list(t.shape), "dtype": str(t.dtype).removeprefix("torch."), "sum": d.sum().item(),
-            "sumsq": (d * d).sum().item(), "sha256": hashlib.sha256(t.detach().contiguous().numpy().tobytes()).hexdigest()}
 
 
-def vocab_hashes(tokenizer_json: dict) -> dict:
-    model = tokenizer_json["model"]
-    merges = [m.split(" ", 1) if isinstance(m, str) else list(m) for m in model["merges"]]
-    return {"vocab_sha256": hashlib.sha256(json.dumps(model["vocab"], sort_keys=True, ensure_ascii=False).encode()).hexdigest(),
-            "merges_sha256": hashlib.sha256(json.dumps(merges, ensure_ascii=False).encode()).hexdigest(),
-            "vocab_size": len(model["vocab"]), "num_merges": len(merges)}
 
 
 # ---- helpers --------------------------------------------------------------------------------------------------
