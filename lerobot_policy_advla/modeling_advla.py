@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import torch
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
@@ -90,6 +91,14 @@ class Prefix:
     last_logits: Tensor  # (B, V) logits at the last prefix position (predict the first action token)
     context: ExpertContext  # the expert's cross-attention K/V of f_c
     head_context: ExpertContext | None = None  # the learned verification head's K/V of f_c (verify_head != none)
+
+
+class ModelInputs(NamedTuple):
+    """What `ADVLAModel` consumes, from a preprocessed batch (`ADVLAPolicy.prepare_inputs`)."""
+
+    images: list[Tensor]  # one (B, 3, S, S) float in [0, 1] per camera, in `config.image_features` order
+    prompt_ids: Tensor  # (B, L) long, the task + state prompt, left padded
+    prompt_mask: Tensor  # (B, L), True / 1 = real token
 
 
 @dataclass
@@ -736,7 +745,8 @@ class ADVLAModel(nn.Module):
         rest = self.draft(prefix, M - m0, noise=noise[:, m0:], **rtc_kwargs)  # (B, M - m0, H, A)
         out = self._verify_and_select(prefix, torch.cat([first, rest], dim=1), generator)
         out.actions = torch.where(agree[:, None, None], first[:, 0], out.actions)
-        out.chosen = torch.where(agree, torch.zeros_like(out.chosen), out.chosen)
+        if out.chosen is not None:  # selection='draft_mean' picks none: the disagreeing samples run the mean
+            out.chosen = torch.where(agree, torch.zeros_like(out.chosen), out.chosen)
         out.num_drafted = torch.where(agree, torch.full_like(out.num_drafted, m0), out.num_drafted)
         out.agreed = agree
         return out
@@ -1098,6 +1108,17 @@ class ADVLAPolicy(PreTrainedPolicy):
 
     # ---- inputs -------------------------------------------------------------------------------------------
 
+    def prepare_inputs(self, batch: dict[str, Tensor]) -> ModelInputs:
+        """A preprocessed batch (ADVLA's preprocessor output) -> the model's inputs: the current frame of every
+        camera resized with padding to the backbone's image size, and the tokenized prompt.
+
+        `ADVLAModel.sample_actions(*policy.prepare_inputs(batch))` and `model.prefill(*...)` take them as they are.
+        Raises KeyError naming the missing camera or prompt key, and ValueError for processors of another
+        checkpoint.
+        """
+        ids, mask = self._prompt(batch)
+        return ModelInputs(self._images(batch), ids, mask)
+
     def _images(self, batch: dict[str, Tensor]) -> list[Tensor]:
         size = self.config.image_size or self.model.backbone.native_image_size
         missing = [k for k in self.config.image_features if k not in batch]
@@ -1152,10 +1173,8 @@ class ADVLAPolicy(PreTrainedPolicy):
                 reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         actions = batch[ACTION]
         self._check_actions(actions)
-        ids, mask = self._prompt(batch)
-        out = self.model.compute_loss(
-            self._images(batch), ids, mask, actions, batch.get("action_is_pad"), noise=noise, time=time
-        )
+        out = self.model.compute_loss(*self.prepare_inputs(batch), actions, batch.get("action_is_pad"), noise=noise,
+                                      time=time)
         loss = out["loss_ar"] + self.config.fm_loss_weight * out["loss_fm"]
         if "loss_mdm" in out:  # drafter masked / both: L = L_AR + lambda L_FM + mu L_MDM
             loss = loss + self.config.mdm_loss_weight * out["loss_mdm"]
@@ -1184,7 +1203,8 @@ class ADVLAPolicy(PreTrainedPolicy):
         padding, its last action repeated), else an episode's first chunk (verified). `select_action` passes
         its own. The call keeps no state."""
         self.eval()
-        ids, mask = self._prompt(batch)
+        inputs = self.prepare_inputs(batch)
+        ids = inputs.prompt_ids
         rtc = {"inference_delay": inference_delay, "prev_chunk_left_over": prev_chunk_left_over}
         if "execution_horizon" in kwargs:
             rtc["execution_horizon"] = kwargs["execution_horizon"]
@@ -1192,7 +1212,7 @@ class ADVLAPolicy(PreTrainedPolicy):
                          and self.config.selection == "coherent" and self.config.inference_mode == "adv")
         if from_leftover:  # the plan the RTC engine hands over: the previous chunk's unexecuted steps
             coherence_tail = self.model.rtc_prefix(prev_chunk_left_over, ids.shape[0], 1, prev_chunk_left_over)
-        out = self.model.sample_actions(self._images(batch), ids, mask, noise=noise, generator=generator,
+        out = self.model.sample_actions(*inputs, noise=noise, generator=generator,
                                         coherence_tail=coherence_tail, **rtc)
         self.last_diagnostics = self._diagnostics(out)
         if from_leftover:
@@ -1321,4 +1341,4 @@ def check_drafter_override(saved, runtime, checkpoint: str) -> None:
         )
 
 
-__all__ = ["ADVLAModel", "ADVLAOutput", "ADVLAPolicy", "Prefix", "expand_cache"]
+__all__ = ["ADVLAModel", "ADVLAOutput", "ADVLAPolicy", "ModelInputs", "Prefix", "expand_cache"]
