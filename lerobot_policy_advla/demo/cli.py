@@ -8,12 +8,10 @@
    the policy's held-out chunk error against the best constant action (demo/heldout.py);
 5. write `report.md`, `report.json` and `report.png`, with the exact commands to reproduce every step.
 
-The default run takes about 49 minutes on a shared 2-core CPU (measured 49.3 min with LeRobot 0.7.1 at a load
-average of ~9, the cameras recorded as video: recording 33.3, training 13.8, evaluations 1.9; on the idle box
-LeRobot 0.6.1's run took 21.2) and solves the task (5/5 in both modes in the committed report of that run,
-docs/demo_report). `advla-demo --quick` (5 min on an idle 2-core CPU, 13
-under load) is the smoke run CI does: it shows the pipeline runs end to end and how far 150 training steps get
-on held-out chunks, but it is too short to solve the task (0% success is its expected result).
+The default run solves the task (5/5 in both modes in docs/demo_report/report.md, whose Time section has the
+stage times; recording takes most of it). `advla-demo --quick` is the smoke run CI does: it shows the pipeline
+runs end to end and how far 150 training steps get on held-out chunks, but it is too short to solve the task
+(0% success is its expected result).
 """
 
 from __future__ import annotations
@@ -33,6 +31,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
+# How long a user should expect to wait, for `--help`: the committed report's total (docs/demo_report/report.json,
+# `total_s`; tests/test_demo_summary.py checks the two agree).
+RUN_TIME_HELP = (
+    "Run time: the default run takes about 49 minutes on a shared 2-core CPU (measured 49.3 min at a load\n"
+    "average of ~9, the cameras recorded as video). `--quick` takes 5 min on an idle 2-core CPU, 13 under load.\n"
+)
+
+
 @dataclass(frozen=True)
 class DemoPlan:
     task: str = "button-press-topdown-v3"
@@ -40,7 +46,7 @@ class DemoPlan:
     held_out: int = 2
     steps: int = 2400
     batch_size: int = 8
-    num_workers: int = 0  # on 2 cores a loader process slows the update more than it hides (0.37 vs 0.5 s/step)
+    num_workers: int = 0  # on 2 cores a loader process takes more of the update's CPU than it hides
     eval_episodes: int = 5
     eval_episode_length: int = 300  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500)
     chunk_size: int = 20
@@ -167,7 +173,7 @@ def read_eval(out: Path) -> dict:
 
 
 def parse_args(argv: list[str] | None) -> tuple[DemoPlan, Path, bool, Path | None]:
-    p = argparse.ArgumentParser(prog="advla-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="advla-demo", description=f"{__doc__}\n{RUN_TIME_HELP}", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
                    help="smoke run, 5-13 min on 2 cores: the pipeline end to end, too short to solve the task")
     p.add_argument("--output-dir", type=Path, default=Path("outputs/advla_demo"))

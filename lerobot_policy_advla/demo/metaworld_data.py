@@ -20,8 +20,8 @@ A policy trained on these frames sees, at eval time, what it saw in training (ex
 Episodes. Seeds ``seed_start, seed_start + 1, ...`` are tried in order; each is seeded like ``MetaworldEnv.reset`` does
 (``env.seed(s)`` and ``env.reset(seed=s)``). Only seeds where the expert succeeds within ``max_steps`` are recorded,
 until ``n_episodes`` are kept; the kept and the skipped seeds are in the :class:`RecordSummary` (and in
-``meta/advla_recording.json`` inside the dataset). Each seed is screened first without rendering (physics is about a
-millisecond a step, rendering ~100-200 ms a frame, and rendering does not change the trajectory), so a failing seed
+``meta/advla_recording.json`` inside the dataset). Each seed is screened first without rendering (a physics step
+costs a small fraction of a rendered frame, and rendering does not change the trajectory), so a failing seed
 costs nothing to speak of. A kept episode holds the frames up to and including the one whose action produced the
 first success, plus ``frames_after_success`` more (capped at the env's 500-step limit).
 
@@ -29,10 +29,9 @@ Why not step lerobot's ``MetaworldEnv`` itself: its ``step`` renders every frame
 recorder steps the raw metaworld env (``MetaworldEnv._env``, reset and seeded as ``MetaworldEnv.reset`` does) and
 renders through ``MetaworldEnv._format_raw_obs``, the same call ``reset``/``step`` make.
 
-Speed on the 2-core dev box, idle: ~96 ms a recorded frame (render 82 ms at 480 px, preprocess + resize 1 ms, PNG
-write ~6 ms; writing video took about half the PNG time, under load), i.e. ~7.3 s an episode of
-button-press-topdown-v3 (~75 frames) and ~6 min for 50 episodes. Rendering dominates (default quality: 4096 px shadow map, 4x MSAA). Eval renders the same way, so the fast render flags must not
-be used here. llvmpipe's thread count (LP_NUM_THREADS) does not change the pixels.
+Speed: rendering at 480 px dominates the cost of a recorded frame (preprocessing, resizing and writing the
+image or video are small beside it; default quality: 4096 px shadow map, 4x MSAA). Eval renders the same way, so
+the fast render flags must not be used here. llvmpipe's thread count (LP_NUM_THREADS) does not change the pixels.
 """
 
 from __future__ import annotations

@@ -89,8 +89,9 @@ def selection_summary(perplexity: torch.Tensor, error: torch.Tensor, chosen: tor
 
 
 def cheap_rules_summary(error: torch.Tensor, chosen: torch.Tensor, mean_error, one_step_error) -> dict:
-    """`draft_mean_minus_chosen` / `one_step_minus_chosen` (paired per frame, 95% CI) where those errors were
-    measured (reports written before they existed have neither)."""
+    """`draft_mean_minus_chosen` / `one_step_minus_chosen` (paired per frame, 95% CI), each only where its error
+    list is given (None, as in report.json files of the old format, leaves it out). error (N, M); chosen (N,);
+    mean_error / one_step_error (N,) lists or None."""
     err_chosen = error[torch.arange(error.shape[0]), chosen]
     out = {}
     for key, errs in (("draft_mean", mean_error), ("one_step", one_step_error)):
@@ -145,13 +146,12 @@ def analyze_verifier(
     policy, batches = heldout_batches(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
                                       batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
-    one_gen = torch.Generator().manual_seed(seed + 1)  # its own stream: the M drafts stay those of earlier reports
+    one_gen = torch.Generator().manual_seed(seed + 1)  # its own stream: the M drafts do not depend on it
     model = policy.model
     ppl_rows, err_rows, chosen, mean_err, one_err = [], [], [], [], []
     for batch in batches:
-        images = policy._images(batch)
-        ids, mask = policy._prompt(batch)
-        out = model.sample_actions(images, ids, mask, mode="adv", num_drafts=num_drafts, generator=gen)
+        inputs = policy.prepare_inputs(batch)
+        out = model.sample_actions(*inputs, mode="adv", num_drafts=num_drafts, generator=gen)
         target = batch["action"][:, None]  # (B, 1, H, A) normalized
         valid = (~batch["action_is_pad"])[:, None, :, None].float()  # (B, 1, H, 1)
 
@@ -159,7 +159,7 @@ def analyze_verifier(
             return ((chunks - target).pow(2) * valid).sum((2, 3)) / (valid.sum((2, 3)) * target.shape[-1])
 
         # one Euler step from noise, the same prefix the drafts had
-        one = model.draft(model.prefill(images, ids, mask), 1, num_steps=1, generator=one_gen)  # (B, 1, H, A)
+        one = model.draft(model.prefill(*inputs), 1, num_steps=1, generator=one_gen)  # (B, 1, H, A)
         ppl_rows += torch.exp(-out.scores).tolist()
         err_rows += mse(out.drafts).tolist()
         chosen += out.chosen.tolist()
