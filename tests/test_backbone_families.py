@@ -121,7 +121,7 @@ def _padded_batch(cfg):
 
 
 def _inputs(policy, batch):
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    return policy.prepare_inputs(batch)
 
 
 # ---- the family's own uncached forward ----------------------------------------------------------------------
@@ -648,7 +648,7 @@ def test_expert_context_layers_trains_and_drafts_on_the_family(family, family_di
     batch = pre(raw_batch(2, cfg.chunk_size))
     model, bb = policy.model, policy.model.backbone
     embeds, pad_mask = model.embed_prefix(*_inputs(policy, batch))
-    pos = model.positions(pad_mask, [x.shape[-1] for x in policy._images(batch)])
+    pos = model.positions(pad_mask, [x.shape[-1] for x in policy.prepare_inputs(batch).images])
     hidden, _, layers = bb.run_lm_layers(embeds, bb.attention_mask(pad_mask, pad_mask.shape[1]), pos)
     assert len(layers) == bb.num_layers and torch.allclose(layers[-1], hidden, atol=1e-6)
     assert not torch.allclose(layers[0], hidden, atol=1e-3)  # an intermediate layer is not the final one

@@ -210,9 +210,7 @@ def test_coherent_reads_the_plan_from_prev_chunk_left_over():
 
     batch = pre(raw_batch(1, 8, seed=2))
     noise = torch.randn(1, 4, 8, ACTION_DIM, generator=torch.Generator().manual_seed(5))
-    images = policy._images(batch)
-    ids, mask = policy._prompt(batch)
-    drafts = policy.model.sample_actions(images, ids, mask, noise=noise).drafts  # (1, 4, 8, A), first chunk
+    drafts = policy.model.sample_actions(*policy.prepare_inputs(batch), noise=noise).drafts  # (1, 4, 8, A), first chunk
     verified = policy.predict_action_chunk(batch, noise=noise)
     chosen = policy.last_diagnostics["chosen"][0]
     target = (chosen + 1) % 4  # a plan that one other draft continues exactly

@@ -26,7 +26,6 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import ACTION_DIM, raw_batch, tiny_config
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
@@ -78,7 +77,7 @@ def _batch(cfg, tasks=TASKS):
 
 
 def _inputs(policy, batch):
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    return policy.prepare_inputs(batch)
 
 
 # ---- the folder ---------------------------------------------------------------------------------------------

@@ -23,7 +23,6 @@ import torch
 from helpers import ACTION_DIM, cli, raw_batch, run_cli, tiny_config
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.inference.rtc import supports_rtc_inference
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
@@ -284,7 +283,7 @@ def rtc_policy():
     policy.init_rtc_processor()
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     batch = pre(raw_batch(1, cfg.chunk_size, seed=1))
-    inputs = (policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+    inputs = policy.prepare_inputs(batch)
     H, M = cfg.chunk_size, cfg.num_drafts
     noise = torch.randn(1, M, H, ACTION_DIM, generator=torch.Generator().manual_seed(3))
     # what the engine hands over: (execution_horizon, A) normalized actions left from the previous chunk
