@@ -16,7 +16,7 @@ Convention (used by every function here):
                    rho_t = cos(pi/2 * (T + 1 - t) / (T + 1)), and n_T = N (every position is committed after T
                    rounds; rho_T alone is < 1).
 
-Embedding choice (ours): the bins are *added* embeddings, `nn.Embedding(K + 1, D)` plus a learned slot embedding
+Embedding choice: the bins are *added* embeddings, `nn.Embedding(K + 1, D)` plus a learned slot embedding
 (which (h, a) a position is) and a small `nn.Linear(D, K)` output head (`masked_head.MaskedActionHead`), not
 ids of the VLM's vocabulary and not its LM head. Why: (1) the verifier scores Textual FAST *digit* text with the
 LM head; re-purposing vocabulary rows for bins (OpenVLA overwrites the last 256 ids) would move those logits and

@@ -1,4 +1,5 @@
-"""The verifier's math: length-normalized log-likelihood of action text, and draft selection (pure functions).
+"""The verifier's math: length-normalized log-likelihood of action text, and the picks of the selection rules
+(selection.py), as pure functions of tensors.
 
 Given the LM's logits over the action-text tokens of N sequences (teacher forcing), the score of a sequence is
 the mean log-probability of its valid tokens; perplexity = exp(-score). Lower perplexity is better.
@@ -28,9 +29,9 @@ def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor, first_
     Returns:
         (N, T) float32 log-probabilities.
 
-    The first position and the rest are handled apart: no (N, T, V) concatenation of the two (with a ~49k
-    vocabulary that copy cost as much as the LM pass). Measured on (8, 60, 49152) fp32 CPU logits, log_softmax +
-    gather (88 ms) beats cross_entropy (99 ms) and logit(target) - logsumexp (121 ms).
+    The first position and the rest are handled apart, so no (N, T, V) concatenation of the two is made (with a
+    large vocabulary that copy costs as much as the LM pass); log_softmax + gather is the cheapest of the exact
+    formulations on CPU.
     """
     T = targets.shape[1]
     rest = logits[:, : T - 1].float()  # (N, T-1, V)
@@ -77,7 +78,7 @@ def consensus_scores(drafts: Tensor) -> Tensor:
 
 
 def fused_scores(scores: Tensor, confidence: Tensor, weight: float) -> Tensor:
-    """Confidence-weighted fusion (HybridVLA-style, ours): verifier score + weight * the drafter's own confidence.
+    """Confidence-weighted fusion (HybridVLA-style): verifier score + weight * the drafter's own confidence.
 
     scores (B, M): the verify pass's score per draft (higher = better); confidence (B, M): the drafter's own
     confidence in the same unit (masked drafts: the mean log-probability of their committed bin tokens,
@@ -158,7 +159,7 @@ def draft_spread(drafts: Tensor) -> Tensor:
 
 
 def coherence_distances(drafts: Tensor, tail: Tensor) -> Tensor:
-    """How far each draft departs from what the robot was about to do (backward coherence, BID-style; ours).
+    """How far each draft departs from what the robot was about to do (backward coherence, BID-style).
 
     drafts (B, M, H, A) start at the step where the previous chunk's execution stopped; tail (B, T, A), T <= H,
     is that chunk's unexecuted rest, step j of the tail and step j of a draft being the same time step. Returns

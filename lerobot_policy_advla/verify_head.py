@@ -1,5 +1,5 @@
 """A learned verification head (`verify_head="value"`): scores a draft against the observation, trained from
-demonstrations without new labels (ADVLA paper, "learned verification heads"; issue 13).
+demonstrations without new labels (ADVLA paper, "learned verification heads").
 
     f_c (B, P, D_vlm) --ctx_proj--> (B, P, D)  -> per-block cross-attention K/V (once per prefill)
     [draft, draft - mean of its sample's M drafts] (B, M, H, 2A) --in_proj + step embedding--> (B*M, H, D)

@@ -46,7 +46,7 @@ def coherent_policy():
 
 def _drafts(policy, batch, noise):
     m = policy.model
-    prefix = m.prefill(policy._images(batch), *policy._prompt(batch))
+    prefix = m.prefill(*policy.prepare_inputs(batch))
     return prefix, m.draft(prefix, noise.shape[1], noise=noise)  # (1, M, H, A)
 
 
@@ -128,7 +128,7 @@ def test_adaptive_coherent_runs_a_first_draft_near_the_plan_and_drafts_fixed_m_e
     batch = pre(raw_batch(2, cfg.chunk_size, seed=3))
     m, n, H, M = policy.model, cfg.n_action_steps, cfg.chunk_size, cfg.num_drafts
     noise = torch.randn(2, M, H, ACTION_DIM, generator=torch.Generator().manual_seed(2))
-    images, (ids, mask) = policy._images(batch), policy._prompt(batch)
+    images, ids, mask = policy.prepare_inputs(batch)
     _, drafts = _drafts(policy, batch, noise)  # (2, M, H, A): what fixed M drafts
     T = H - n
     tail = torch.stack([drafts[0, 5, :T] + 0.3 * (drafts[0, 0, :T] - drafts[0, 5, :T]), drafts[1, 4, :T]])

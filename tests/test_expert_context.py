@@ -6,7 +6,6 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import ACTION_DIM, randomize_expert, raw_batch, tiny_config
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import ADVLAConfig, make_advla_pre_post_processors
 from lerobot_policy_advla import flow_matching as fm
@@ -29,7 +28,7 @@ def _policy(seed: int = 0, **overrides) -> ADVLAPolicy:
 def _inputs(policy: ADVLAPolicy, seed: int = 1):
     pre, _ = make_advla_pre_post_processors(policy.config, dataset_stats=None)
     batch = pre(raw_batch(2, policy.config.chunk_size, seed=seed))
-    return batch, (policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+    return batch, tuple(policy.prepare_inputs(batch))
 
 
 def _layer_states(policy: ADVLAPolicy, images, ids, mask) -> tuple[list[torch.Tensor], torch.Tensor]:

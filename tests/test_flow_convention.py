@@ -43,7 +43,7 @@ def test_a_memorized_chunk_is_reached_in_one_euler_step_and_a_mirrored_sampler_m
             model.expert.forward = lambda x, t, ctx: expert(x, 1 - t, ctx)
         try:
             with torch.no_grad():
-                prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+                prefix = model.prefill(*policy.prepare_inputs(batch))
                 return model.draft(prefix, 8, noise=noise, num_steps=steps)  # (B, 8, H, A)
         finally:
             model.expert.forward = expert

@@ -13,7 +13,6 @@ import pytest
 import torch
 from helpers import ACTION_DIM, raw_batch, tiny_config
 from lerobot.policies.rtc.configuration_rtc import RTCConfig
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla import masked_diffusion as md
@@ -32,7 +31,7 @@ def both_policy():
     policy = ADVLAPolicy(cfg).eval()
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     batch = pre(raw_batch(2, cfg.chunk_size, seed=1))
-    inputs = (policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+    inputs = policy.prepare_inputs(batch)
     return policy, batch, inputs
 
 
@@ -136,13 +135,13 @@ def test_fused_selection_weight_zero_equals_argmin_and_follows_the_confidence(bo
     swapped[rows, heavy.chosen], swapped[rows, lo] = conf[rows, lo], conf[rows, heavy.chosen]
     old = _set(cfg, selection="fused", fusion_weight=1e6)
     try:
-        again = model._verify_and_select(prefix, heavy.drafts, confidence=conf)
-        moved = model._verify_and_select(prefix, heavy.drafts, confidence=swapped)
+        again = model.verify_and_select(prefix, heavy.drafts, confidence=conf)
+        moved = model.verify_and_select(prefix, heavy.drafts, confidence=swapped)
     finally:
         _set(cfg, **old)
     assert torch.equal(again.chosen, heavy.chosen)
     assert torch.equal(moved.chosen, lo) and not torch.equal(moved.chosen, heavy.chosen)
-    diag = policy._diagnostics(heavy)
+    diag = policy.diagnostics(heavy)
     assert len(diag["drafter_confidence"][0]) == 6 and math.isnan(diag["drafter_confidence"][0][0])
 
 

@@ -9,7 +9,6 @@ import math
 import pytest
 import torch
 from helpers import ACTION_DIM, CAMERAS, randomize_expert, raw_batch, tiny_config
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy, hold_padded_steps
@@ -34,7 +33,7 @@ def policy_and_batch():
 
 
 def _inputs(policy, batch):
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    return policy.prepare_inputs(batch)
 
 
 def _noise(cfg, B, M, seed):

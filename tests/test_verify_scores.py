@@ -28,8 +28,8 @@ def sharp():
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     batch = pre(raw_batch(2, cfg.chunk_size, seed=1))
     model = policy.model
-    images = policy._images(batch)
-    prefix = model.prefill(images, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK])
+    images, ids, mask = policy.prepare_inputs(batch)
+    prefix = model.prefill(images, ids, mask)
     noise = torch.randn(2, 3, cfg.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(3))
     drafts = model.draft(prefix, 3, noise=noise) * 0.5  # (2, 3, H, A): short, distinct texts
     return policy, batch, images, prefix, drafts
@@ -99,7 +99,7 @@ def _adaptive_out(policy, batch, noise, m0, threshold):
     model = policy.model
     model.config.adaptive_drafts, model.config.draft_agreement = m0, threshold
     try:
-        images, ids, mask = policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        images, ids, mask = policy.prepare_inputs(batch)
         return model.sample_actions(images, ids, mask, mode="adv", num_drafts=noise.shape[1], noise=noise)
     finally:
         model.config.adaptive_drafts, model.config.draft_agreement = 0, 1e-3
@@ -172,7 +172,7 @@ def test_draft_mean_and_verified_mean_average_the_right_drafts(sharp):
     policy, batch = sharp[0], sharp[1]
     model = policy.model
     noise = torch.randn(2, 4, policy.config.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(7))
-    images, ids, mask = policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    images, ids, mask = policy.prepare_inputs(batch)
     outs = {}
     for rule in ("argmin", "draft_mean", "verified_mean"):
         model.config.selection = rule
