@@ -7,15 +7,17 @@ configuration still refused, and the state-dict keys and shapes unchanged (check
 did). When a change is *meant* to alter an output, regenerate the file and say in the commit which cases moved
 and why.
 
-Mutations run when this test was written (each in the package's code, then reverted):
-- `refine_rounds` scoring the parent drafts instead of the refined ones: the 16 `rounds1` cases of the verified
-  rules and the head-rounds / rounds2 extras fail;
-- the verify pass's positions shifted by one (`continue_positions(next_position + 1, ...)`): every verified case
-  fails;
-- `coherence_distances` over the tail's steps shifted by one: every coherent case with a tail fails;
-- adaptive M's agreement test `<=` turned into `<`: no case moved (the thresholds lie between two samples'
-  values, not on one), so `test_adaptive_cases_are_mixed` checks that every adaptive case has both kinds of
-  samples instead, the precondition for the torch.where paths to be exercised.
+Mutations run when this test was written (each in the package's code, in a separate worktree, then reverted;
+185 cases, of which 58 are refused configurations):
+- `refine_rounds` scoring the parent drafts instead of the refined ones: 38 cases fail (every `rounds1` grid
+  case, `adv-head-rounds1`, `adv-argmin-rounds2-keep1`);
+- the verify pass's positions shifted by one (`continue_positions(next_position + 1, ...)`): 95 fail (every
+  case with a verify pass, the `select-*` sequences included);
+- `coherence_distances` reading the drafts one step late (`drafts[:, :, 1:T + 1]`): 8 fail (every coherent case
+  with a tail or an RTC leftover, and both coherent `select_action` sequences);
+- adaptive M's agreement test `<=` turned into `<`: no case moves (each threshold lies between two samples'
+  values, never on one), so this test does not guard the boundary; `test_adaptive_cases_are_mixed` checks the
+  precondition that makes the adaptive cases exercise both branches (agreed and not) in one batch.
 """
 
 from __future__ import annotations
