@@ -3,8 +3,8 @@
 Layout in transformers 5.22 (unchanged since 5.5): ``vlm.model.vision_tower`` (InternViT), ``vlm.model.multi_modal_projector`` (after
 a 0.5 pixel shuffle), ``vlm.model.language_model`` (a Qwen3 / Qwen2 model) and ``vlm.lm_head``.
 
-Convention (ours: InternVL's dynamic tiling is replaced by one tile per camera, so every camera costs the same
-tokens): each camera is one square of the vision config's side (448 for InternVL3.5: (448/14)^2 / 4 = 256
+Convention (this backbone's, not InternVL's processor's: the dynamic tiling is replaced by one tile per camera,
+so every camera costs the same tokens): each camera is one square of the vision config's side (448 for InternVL3.5: (448/14)^2 / 4 = 256
 tokens), normalized with ImageNet mean/std (InternVL's processor), framed as ``<img> <IMG_CONTEXT> x n </img>``
 (the start/end ids come from the checkpoint's tokenizer); 1-D positions; no chat template.
 """

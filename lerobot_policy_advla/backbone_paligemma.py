@@ -1,11 +1,11 @@
 """PaliGemma / PaliGemma 2 (`PaliGemmaForConditionalGeneration`) as an ADVLA backbone: a prefix-LM.
 
 Layout in transformers 5.22: ``vlm.model.vision_tower`` (`SiglipVisionModel`, whose parameters sit directly under
-it since the 5.5 -> 5.22 update: ``vision_tower.embeddings.*``, formerly ``vision_tower.vision_model.embeddings.*``),
+it: ``vision_tower.embeddings.*``; transformers 5.5 nested them as ``vision_tower.vision_model.embeddings.*``),
 ``vlm.model.multi_modal_projector``, ``vlm.model.language_model`` (`GemmaModel` / `Gemma2Model`; Gemma scales its
 token embeddings by sqrt(D) inside the embedding module, and the projected image features go in unscaled, as
 PaliGemma's own forward does) and ``vlm.lm_head`` (tied to the embeddings; transformers' PaliGemma applies no
-final-logit soft-capping, so neither do we).
+final-logit soft-capping, so neither does this backbone).
 
 Convention (PaliGemma's processor): ``<image> x n  <bos> prompt``: each camera's (S/14)^2 SigLIP tokens (256 at
 the checkpoints' 224 px; `native_image_size` is the vision config's), images normalized to [-1, 1], then BOS (the

@@ -3,7 +3,7 @@
 Layout in transformers 5.22 (unchanged since 5.5): ``vlm.model.visual`` (the ViT with 2x2 patch merger), ``vlm.model.language_model``
 (`Qwen2_5_VLTextModel`, final norm included) and ``vlm.lm_head``.
 
-Convention (ours, fixed so that a checkpoint always sees the same token layout):
+Convention (this backbone's, fixed so that a checkpoint always sees the same token layout):
 - each camera is one square image of side S (`native_image_size` = 224, or --policy.image_size, a multiple of
   patch 14 x merge 2 = 28), as one temporal frame repeated to the 2-frame temporal patch (what Qwen's image
   processor does for a still image), normalized with the CLIP mean/std of Qwen's processor: (S/28)^2 tokens

@@ -14,8 +14,8 @@ loads it in every LeRobot CLI (with the plugin installed).
 
 Why this module wraps a LeRobot function: in 0.7 the card is rendered by the free function
 `lerobot.common.train_utils.generate_model_card`, which `_push_bundle` (and `lerobot-convert-dcp`) look up in that
-module at call time; it has no per-policy hook (0.6.1's `PreTrainedPolicy.generate_model_card` method is gone)
-and renders only LeRobot's generic template. `install()` (run once at plugin import) therefore replaces that
+module at call time; it has no per-policy hook (`PreTrainedPolicy` has no card method to override) and renders
+only LeRobot's generic template. `install()` (run once at plugin import) therefore replaces that
 module attribute by `generate_model_card` below, which:
   * for every config that is not an `ADVLAConfig` calls LeRobot's function unchanged (same arguments, same card);
   * for ADVLA configs calls LeRobot's function too and keeps its card (metadata, Model Details, Inputs & Outputs,

@@ -48,8 +48,9 @@ def build_tiny_tokenizer() -> PreTrainedTokenizerFast:
         clean_up_tokenization_spaces=False,  # else decode would rewrite "a ." as "a."
     )
     # No BPE word cache. With no merges it saves nothing, and with use_regex=False a whole action text is one
-    # "word": every new draft's text was cached (~5 KB each, up to 10,000 entries), so resident memory grew
-    # ~22 KB per `adv` chunk for ~2,500 chunks (benchmarks/memory_growth.py). Set on the wrapped tokenizer:
+    # "word": every new draft's text would be cached (up to 10,000 entries), so resident memory would grow with
+    # every `adv` chunk until the cache is full (benchmarks/memory_growth.py; its results, with and without the
+    # cache: benchmarks/results/memory_growth_cpu_tiny*.md). Set on the wrapped tokenizer:
     # PreTrainedTokenizerFast copies `tokenizer_object` through its JSON form, which drops `cache_capacity`.
     fast.backend_tokenizer.model = models.BPE(vocab=vocab, merges=[], unk_token=UNK, cache_capacity=0)
     return fast

@@ -4,9 +4,8 @@ LeRobot encodes each camera with SVT-AV1 through pyav, and without this every sa
 ~22-line banner, libav's "[mp4 @ 0x...] Starting second pass" line (LeRobot's encoder thread restores FFmpeg's own
 log callback, which prints at INFO) and a Hugging Face `datasets` "Map" progress bar. Errors still print.
 
-(Under LeRobot 0.6.1 this module also shortened LeRobot's torchcodec load-failure warning, a ~60-line traceback
-per dataset. LeRobot 0.7 logs that failure in two lines without a traceback, so the filter is gone:
-tests/test_setup.py checks LeRobot's message stays that short.)
+LeRobot's torchcodec load-failure warning is left alone: LeRobot logs it in two lines without a traceback
+(tests/test_setup.py checks that it stays that short).
 """
 
 from __future__ import annotations

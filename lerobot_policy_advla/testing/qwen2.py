@@ -63,7 +63,9 @@ def _split_by_lower_ranks(token: bytes, ranks: dict[bytes, int], max_rank: int) 
 def tokenizer_json(cache_dir: Path, ranks_path: Path | None = None) -> Path:
     """The ranks as a `tokenizer.json` (byte-level BPE + Qwen2's regex + Qwen2.5-VL's specials), built once.
 
-    About 10 s the first time (the merges are rebuilt in Python); written atomically next to a size/mtime tag.
+    Slow the first time (the merges are rebuilt in Python), so the file is cached in `cache_dir` under a name
+    carrying the ranks file's size and mtime and the transformers version (rebuilt when one changes), written
+    atomically.
     """
     import transformers
 
