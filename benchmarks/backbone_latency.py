@@ -118,9 +118,7 @@ def _inputs(policy, cfg, device):
     raw = {"observation.images.image": torch.rand(1, 3, 256, 256, generator=g),
            "observation.state": torch.rand(1, bs.STATE_DIM, generator=g) * 2 - 1, "task": [bs.INSTRUCTION]}
     batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in pre(raw).items()}
-    from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
-
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+    return tuple(policy.prepare_inputs(batch))  # (images, prompt ids, prompt mask)
 
 
 def time_family(name: str, args, root: Path, cache: Path) -> dict:

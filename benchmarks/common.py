@@ -361,6 +361,27 @@ def write_outputs(stem: Path, result: dict, markdown: str) -> None:
     print(markdown)
 
 
+def write_block(path: Path, begin: str, end: str, body: str) -> str:
+    """Rewrite the text between a generated block's `begin` and `end` marker lines in `path`; returns the file.
+
+    The begin marker is found by its tag (`<!-- NAME:BEGIN`, whatever note in parentheses follows it) and written
+    back as `begin`, so a block keeps regenerating after its writer or its file moved. Everything outside the
+    markers is kept byte for byte. Raises SystemExit naming the missing marker.
+    """
+    path = Path(path)
+    text = path.read_text()
+    tag = begin.split(":BEGIN", 1)[0] + ":BEGIN"
+    start = text.find(tag)
+    stop = text.find(end, start) if start >= 0 else -1
+    if start < 0 or stop < 0:
+        raise SystemExit(f"{path}: expected a block between `{tag} ... -->` and `{end}`, found "
+                         f"{'no ' + tag if start < 0 else 'no ' + end + ' after it'}. Add both marker lines where "
+                         "the block belongs (or pass the file that holds them).")
+    new = f"{text[:start]}{begin}\n{body}\n{text[stop:]}"
+    path.write_text(new)
+    return new
+
+
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     def fmt(v):
         if isinstance(v, float):

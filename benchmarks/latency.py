@@ -19,8 +19,7 @@ What is timed (batch 1, one chunk per call, warm-up rounds first, then `--reps` 
   `sample_actions` returns;
 - the verify compute floor: a bare language-model forward over the same (M, T) action tokens on a prefix cache
   already expanded to M rows: `backbone.run_lm` then the LM head over the scored positions (`lm_forward_floor`;
-  no cache expansion, no log-softmax, no gather). `verify_floor` is the body alone (no LM head), as a detail;
-- before/after of the inference optimizations (`benchmarks/legacy_inference.py` holds the previous code).
+  no cache expansion, no log-softmax, no gather). `verify_floor` is the body alone (no LM head), as a detail.
 
 Random-init caveat: an untrained expert returns its input noise and an untrained LM decodes arbitrary text. So
 without --checkpoint the drafts are fed smooth random chunks (`smooth_noise`: what trained drafts look like, so
@@ -48,7 +47,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla for checkpoints' config.json)
-import legacy_inference  # noqa: E402
 
 logger = logging.getLogger("latency")
 
@@ -148,7 +146,7 @@ def ar_teacher_forced(model, images, ids, mask, target_ids: torch.Tensor, target
     for j in range(T):
         for b in range(B):
             if j < len(pieces[b]):
-                model._constrained_argmax(logits[b], texts[b])
+                model.constrained_argmax(logits[b], texts[b])
                 texts[b] += pieces[b][j]
         attn = torch.cat([attn, torch.ones(B, 1, dtype=attn.dtype, device=attn.device)], dim=1)
         hidden, cache = model.backbone.run_lm(model.backbone.embed_tokens(target_ids[:, j : j + 1]), attn,
@@ -245,10 +243,6 @@ def build_variants(args, setup, device, policy, batch, inputs, clocks, smolvla, 
         m = int(mask.sum(1).float().median())  # the median draft text: T tokens
         row = int((mask.sum(1) == m).nonzero()[0]) if bool((mask.sum(1) == m).any()) else 0
         fns[f"ar@T={m}"] = lambda: ar_teacher_forced(policy.model, *inputs, ids[row : row + 1], mask[row : row + 1])
-    if not args.skip_before:
-        fns["adv M=8 (before)"] = legacy_inference.patched(policy.model, advla_call(
-            policy, batch, noise8, inference_mode="adv", num_drafts=8))
-        fns["ar (before)"] = legacy_inference.patched(policy.model, ar_call)  # same greedy tokens, old code
     for name, (sv_policy, sv_batch, _) in smolvla.items():
         fns[name] = (lambda p=sv_policy, b=sv_batch: _smolvla_call(p, b))
     return fns
@@ -314,7 +308,7 @@ def run(args) -> dict:
         batch = pre(setup.features.raw_batch(1, seed=0, task=args.task))
         smolvla = build_smolvla_variants(args, setup, device)
         build_s = time.perf_counter() - t0
-        inputs = (policy._images(batch), *policy._prompt(batch))
+        inputs = tuple(policy.prepare_inputs(batch))
         check_recipe_matches(policy, inputs, draft_noise(args, 1, 8, setup.chunk_size, policy.model.action_dim, device))
         clocks: dict[int, PhaseClock] = {}
         ar_log: list[bool] = []
@@ -436,7 +430,7 @@ def targets(result: dict, args) -> dict:
         out["verify_over_lm_forward_M8"] = {"value": r, "target": "<= 1.2", "met": r <= 1.2}
         r = rows["adv M=8"]["verify_over_floor"]
         out["verify_over_lm_body_M8"] = {"value": r, "target": "detail: body only, no LM head", "met": None}
-    ar_names = [n for n in rows if n.startswith("ar") and "(before)" not in n]
+    ar_names = [n for n in rows if n.startswith("ar")]
     for name in ar_names:
         if adv8 and rows[name]["total"]["n"]:
             r = _median(rows, name) / adv8
@@ -460,10 +454,6 @@ def targets(result: dict, args) -> dict:
                                "loglog_exponent": common.loglog_slope(ms, ys),
                                f"ratio_M{ms[-1]}_over_M{ms[0]}": ys[-1] / ys[0],
                                "target": "sub-linear (exponent < 1)", "met": common.loglog_slope(ms, ys) < 1.0}
-    for name in [n for n in rows if n.endswith("(before)")]:
-        after = {"ar (before)": "ar (with fallback)"}.get(name, name.replace(" (before)", ""))
-        out[f"speedup {after}"] = {"before_ms": _median(rows, name), "after_ms": _median(rows, after),
-                                   "speedup": _median(rows, name) / _median(rows, after)}
     return out
 
 
@@ -530,7 +520,8 @@ def parse_args(argv=None):
     p.add_argument("--ar-max-tokens", type=int, default=None,
                    help="cap free AR decoding (default: the config's max_action_tokens); for quick smoke runs")
     p.add_argument("--skip-smolvla", action="store_true")
-    p.add_argument("--skip-before", action="store_true", help="do not time the pre-optimization code")
+    # the stored results' commands pass it; the pre-optimization code it skipped is no longer timed
+    p.add_argument("--skip-before", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help="output stem (default benchmarks/results/latency_<device>_<size>)")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)

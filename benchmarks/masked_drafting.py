@@ -47,7 +47,7 @@ def build(args):
 
 def variants(args, policy, batch) -> tuple[dict, dict]:
     model = policy.model
-    inputs = policy._images(batch), batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    inputs = tuple(policy.prepare_inputs(batch))  # (images, prompt ids, prompt mask)
     g = torch.Generator().manual_seed(0)
     chunk = latency.smooth_noise(1, 1, args.chunk_size, args.action_dim, g)[:, 0]  # (1, H, A)
     text_ids, text_mask = model.tokenize_action_text(model.codec.encode(chunk), torch.device(args.device))

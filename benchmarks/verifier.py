@@ -177,8 +177,7 @@ def _noise_robustness(model, prefix, clean, M, sigmas, gen, rec, source, B) -> N
 def measure_batch(policy, pre, raw: dict, swap_task: str, args, gen: torch.Generator, rec: Records) -> None:
     model = policy.model
     batch = pre(dict(raw))
-    images = policy._images(batch)
-    ids, mask = policy._prompt(batch)
+    images, ids, mask = policy.prepare_inputs(batch)
     target, is_pad = batch["action"], batch["action_is_pad"]  # normalized (B, H, A), (B, H)
     B, H, A = target.shape
     M = args.num_drafts
@@ -192,7 +191,8 @@ def measure_batch(policy, pre, raw: dict, swap_task: str, args, gen: torch.Gener
     noise_robustness(model, prefix, drafts[:, 0], M, args.sigmas, gen, rec, "draft")
     # language: the same images/state, another task's instruction
     swapped = pre({**dict(raw), "task": [swap_task] * B})
-    prefix2 = model.prefill(images, *policy._prompt(swapped))
+    swapped_inputs = policy.prepare_inputs(swapped)
+    prefix2 = model.prefill(images, swapped_inputs.prompt_ids, swapped_inputs.prompt_mask)
     rec.swap_scores.append(model.verify(prefix2, drafts).cpu())
     rec.gt_score.append(model.verify(prefix, held[:, None])[:, 0].cpu())
     rec.gt_score_swap.append(model.verify(prefix2, held[:, None])[:, 0].cpu())

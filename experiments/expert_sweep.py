@@ -1,12 +1,12 @@
 """The flow-matching drafter against what a user would pick instead (LeRobot's SmolVLA), offline, on the CPU.
 
-    python benchmarks/expert_sweep.py sampler  --sweep outputs/verification_sweep --out outputs/expert_sweep
-    python benchmarks/expert_sweep.py steps    --sweep outputs/verification_sweep --out outputs/expert_sweep \
+    python experiments/expert_sweep.py sampler  --sweep outputs/verification_sweep --out outputs/expert_sweep
+    python experiments/expert_sweep.py steps    --sweep outputs/verification_sweep --out outputs/expert_sweep \
         --euler-steps 1,2,4
-    python benchmarks/expert_sweep.py train    --sweep outputs/verification_sweep --out outputs/expert_sweep \
+    python experiments/expert_sweep.py train    --sweep outputs/verification_sweep --out outputs/expert_sweep \
         --variant layers --overrides=--policy.expert_context=layers
-    python benchmarks/expert_sweep.py compare  --sweep outputs/verification_sweep --out outputs/expert_sweep
-    python benchmarks/expert_sweep.py report   --sweep outputs/verification_sweep --out outputs/expert_sweep
+    python experiments/expert_sweep.py compare  --sweep outputs/verification_sweep --out outputs/expert_sweep
+    python experiments/expert_sweep.py report   --sweep outputs/verification_sweep --out outputs/expert_sweep
 
 Everything reuses `verification_sweep.py`'s data and protocol: its multi-task MetaWorld dataset (`--sweep`), its
 held-out frames (`load_heldout_batches`: 256 frames of the 8 held-out episodes), its SmolVLA checkpoint, its ADVLA
@@ -14,7 +14,7 @@ training recipe (`train_command`), MSE in raw action units through each policy's
 bootstrap over episodes (`cluster_ci`). SmolVLA is re-run here on the same frames in the same loop, so every
 difference is paired frame by frame.
 
-Stages (each writes JSON into --out; `report` assembles them into benchmarks/results/expert_sweep.{json,md}):
+Stages (each writes JSON into --out; `report` assembles them into experiments/results/expert_sweep.{json,md}):
 - `sampler`: no retraining. On the sweep's final ADVLA checkpoint, `diffusion`, `adv` (paper argmin) and
   `draft_mean` held-out chunk MSE vs the number of Euler steps (`num_steps`) and the noise temperature (the
   initial noise times T), the same M noises per frame under every setting;
@@ -40,8 +40,8 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import verification_sweep as vs  # noqa: E402
 
 RULES = ("adv (paper argmin)", "diffusion", "draft_mean")
 
@@ -61,9 +61,9 @@ def smolvla_rows(sweep: Path, batches: list[dict], seed: int, cache: Path) -> np
 @torch.no_grad()
 def smolvla_mse_rows(sweep: Path, batches: list[dict], seed: int) -> np.ndarray:
     """SmolVLA's (the sweep's checkpoint) per-frame raw MSE on `batches`; its own sampler noise, seeded."""
-    policy, pre, post = vs.load_smolvla(sweep / "smolvla_train" / "checkpoints" / "last" / "pretrained_model")
+    policy, pre, post = sl.load_smolvla(sweep / "smolvla_train" / "checkpoints" / "last" / "pretrained_model")
     torch.manual_seed(seed)
-    return torch.cat([vs.raw_chunk_mse(post(policy.predict_action_chunk(pre(dict(raw)))), raw["action"],
+    return torch.cat([sl.raw_chunk_mse(post(policy.predict_action_chunk(pre(dict(raw)))), raw["action"],
                                        raw["action_is_pad"]) for raw in batches]).numpy()
 
 
@@ -84,7 +84,7 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
     from lerobot_policy_advla.verifier import draft_spread
 
     from lerobot.policies.factory import make_pre_post_processors
-    from verifier import load_policy
+    from studylib import load_policy
 
     policy, pre = load_policy(checkpoint, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
@@ -97,16 +97,16 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
         for raw in batches:
             target, is_pad = raw["action"], raw["action_is_pad"]
             b = pre(dict(raw))
-            prefix = model.prefill(policy._images(b), *policy._prompt(b))
+            prefix = model.prefill(*policy.prepare_inputs(b))
             noise = torch.randn(target.shape[0], num_drafts, *target.shape[1:], generator=gen)
             for sname, s in settings.items():
                 drafts, conf = model.draft_with_confidence(cfg.drafter, prefix, num_drafts,
                                                            noise=noise * s.get("temperature", 1.0),
                                                            num_steps=s.get("num_steps"))
-                chunks = {"adv (paper argmin)": model._verify_and_select(prefix, drafts, confidence=conf).actions,
+                chunks = {"adv (paper argmin)": model.verify_and_select(prefix, drafts, confidence=conf).actions,
                           "diffusion": drafts[:, 0], "draft_mean": drafts.mean(1)}
                 for rname, chunk in chunks.items():
-                    rows.setdefault(f"{sname} {rname}", []).append(vs.raw_chunk_mse(post(chunk), target, is_pad))
+                    rows.setdefault(f"{sname} {rname}", []).append(sl.raw_chunk_mse(post(chunk), target, is_pad))
                 if spreads is not None:
                     spreads.setdefault(sname, []).append(draft_spread(drafts))
     finally:
@@ -119,14 +119,14 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
 def paired_summary(rows: dict[str, np.ndarray], base: np.ndarray, episodes: np.ndarray) -> dict:
     """Mean of each row, and its paired difference to `base` (SmolVLA) with a 95% CI over episodes."""
     return {k: {"mse": float(v.mean()), "minus_smolvla": float((v - base).mean()),
-                "ci95_episodes": vs.cluster_ci(v - base, episodes)} for k, v in rows.items()}
+                "ci95_episodes": sl.cluster_ci(v - base, episodes)} for k, v in rows.items()}
 
 
 def heldout(sweep: Path, args) -> tuple[list[dict], np.ndarray]:
     from lerobot.configs.policies import PreTrainedConfig
 
-    chunk = PreTrainedConfig.from_pretrained(vs.checkpoint_dir(sweep, args.steps)).chunk_size
-    batches = vs.load_heldout_batches(sweep, chunk, args.max_frames, args.batch_size)
+    chunk = PreTrainedConfig.from_pretrained(sl.checkpoint_dir(sweep, args.steps)).chunk_size
+    batches = sl.load_heldout_batches(sweep, chunk, args.max_frames, args.batch_size)
     return batches, np.concatenate([b["episode_index"].numpy() for b in batches])
 
 
@@ -138,8 +138,8 @@ def stage_sampler(args) -> dict:
                  for t in args.temperatures}
     t0 = time.perf_counter()
     base = smolvla_rows(args.sweep, batches, args.seed, args.out / "smolvla_rows.npz")
-    rows = advla_rows(vs.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed)
-    return {"checkpoint": str(vs.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
+    rows = advla_rows(sl.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed)
+    return {"checkpoint": str(sl.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
             "smolvla_mse": float(base.mean()), "settings": settings, "rows": paired_summary(rows, base, episodes),
             "seconds": time.perf_counter() - t0}
 
@@ -155,9 +155,9 @@ def stage_steps(args) -> dict:
     t0 = time.perf_counter()
     base = smolvla_rows(args.sweep, batches, args.seed, args.out / "smolvla_rows.npz")
     spreads: dict = {}
-    rows = advla_rows(vs.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed,
+    rows = advla_rows(sl.checkpoint_dir(args.sweep, args.steps), batches, settings, args.num_drafts, args.seed,
                       spreads=spreads)
-    return {"checkpoint": str(vs.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
+    return {"checkpoint": str(sl.checkpoint_dir(args.sweep, args.steps)), "frames": int(base.size),
             "smolvla_mse": float(base.mean()), "settings": settings, "rows": paired_summary(rows, base, episodes),
             "spread": {k: {"mean": float(v.mean()), "median": float(np.median(v))} for k, v in spreads.items()},
             "seconds": time.perf_counter() - t0}
@@ -169,7 +169,7 @@ def stage_train(args) -> dict:
 
     run = args.out / args.variant
     run.mkdir(parents=True, exist_ok=True)
-    cmd = vs.train_command(args.sweep, args.steps, args.save_freq)
+    cmd = sl.train_command(args.sweep, args.steps, args.save_freq)
     cmd = [c for c in cmd if not c.startswith("--output_dir=")] + [*args.overrides, f"--output_dir={run / 'train'}"]
     (run / "train_command.txt").write_text(" ".join(cmd) + "\n")
     load0, t0 = os.getloadavg(), time.perf_counter()
@@ -187,7 +187,7 @@ BASELINE = "baseline (expert_context=final, the sweep's run)"
 
 def variant_checkpoint(args, variant: str) -> Path:
     if variant == BASELINE:
-        return vs.checkpoint_dir(args.sweep, args.steps)
+        return sl.checkpoint_dir(args.sweep, args.steps)
     return args.out / variant / "train" / "checkpoints" / f"{args.steps:06d}" / "pretrained_model"
 
 
@@ -211,7 +211,7 @@ def stage_compare(args) -> dict:
         for rname in RULES:
             d = per_variant[v][f"{v} {rname}"] - per_variant[variants[0]][f"{variants[0]} {rname}"]
             out["minus_baseline"][f"{v} {rname}"] = {"mean": float(d.mean()),
-                                                     "ci95_episodes": vs.cluster_ci(d, episodes)}
+                                                     "ci95_episodes": sl.cluster_ci(d, episodes)}
     return out
 
 
@@ -311,8 +311,8 @@ def parse_args(argv=None):
     p.add_argument("--sweep", type=Path, default=Path("outputs/verification_sweep"),
                    help="verification_sweep.py's --out: dataset, checkpoints, SmolVLA")
     p.add_argument("--out", type=Path, default=Path("outputs/expert_sweep"))
-    p.add_argument("--steps", type=int, default=vs.STEPS)
-    p.add_argument("--save-freq", type=int, default=vs.SAVE_FREQ)
+    p.add_argument("--steps", type=int, default=sl.STEPS)
+    p.add_argument("--save-freq", type=int, default=sl.SAVE_FREQ)
     p.add_argument("--variant", default="layers", help="train: the run's folder name under --out")
     p.add_argument("--overrides", action="append", default=[],
                    help="train: one extra lerobot-train flag, as --overrides=--policy.x=1 (repeat for more)")
@@ -322,7 +322,7 @@ def parse_args(argv=None):
     p.add_argument("--max-frames", type=int, default=256)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "expert_sweep")
+    p.add_argument("--results", type=Path, default=sl.RESULTS_DIR / "expert_sweep")
     return p.parse_args(argv)
 
 

@@ -1,7 +1,7 @@
 """The masked drafter on the verification sweep's multi-task data: flow vs masked vs both, same weights.
 
-    python benchmarks/masked_sweep.py all --sweep outputs/verification_sweep --out outputs/masked_sweep
-    python benchmarks/masked_sweep.py heldout --out outputs/masked_sweep      # one stage again
+    python experiments/masked_sweep.py all --sweep outputs/verification_sweep --out outputs/masked_sweep
+    python experiments/masked_sweep.py heldout --out outputs/masked_sweep      # one stage again
 
 Reuses `verification_sweep.py`'s data, split, held-out frames, bootstrap and simulation code (imported, not
 copied). The sweep's 3000-step ``flow`` checkpoint has no masked head, so:
@@ -36,8 +36,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import verification_sweep as vs  # noqa: E402
 
 SWEEP_START_STEP = 3000
 
@@ -53,7 +53,7 @@ def stage_convert(sweep: Path, out: Path) -> None:
 
     from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
-    src, dst = vs.checkpoint_dir(sweep, SWEEP_START_STEP), start_dir(out)
+    src, dst = sl.checkpoint_dir(sweep, SWEEP_START_STEP), start_dir(out)
     if (dst / "model.safetensors").exists():
         print(f"convert: {dst} exists, kept")
         return
@@ -77,11 +77,11 @@ def stage_convert(sweep: Path, out: Path) -> None:
 def train_command(out: Path, steps: int, save_freq: int) -> list[str]:
     from lerobot_policy_advla.demo.cli import lerobot_bin
 
-    train, _ = vs.episode_split()
+    train, _ = sl.episode_split()
     return [
         lerobot_bin("lerobot-train"), f"--policy.path={start_dir(out)}", "--policy.device=cpu",
         "--policy.push_to_hub=false", "--policy.scheduler_warmup_steps=100",
-        f"--policy.scheduler_decay_steps={steps}", f"--dataset.repo_id={vs.REPO_ID}",
+        f"--policy.scheduler_decay_steps={steps}", f"--dataset.repo_id={sl.REPO_ID}",
         f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}", f"--steps={steps}",
         "--batch_size=8", "--num_workers=1", f"--save_freq={save_freq}", "--log_freq=50", "--seed=1000",
         "--trackio.enable=false", f"--output_dir={out / 'train'}",
@@ -114,33 +114,33 @@ def stage_train(sweep: Path, out: Path, steps: int, save_freq: int) -> None:
     if not (out / "dataset").exists():
         shutil.copytree(sweep / "dataset", out / "dataset")
         print(f"train: dataset copied, stats widened for {widen_dataset_stats(out / 'dataset', start_dir(out))}")
-    if vs.checkpoint_dir(out, steps).exists():
-        print(f"train: {vs.checkpoint_dir(out, steps)} exists, kept")
+    if sl.checkpoint_dir(out, steps).exists():
+        print(f"train: {sl.checkpoint_dir(out, steps)} exists, kept")
         return
-    vs._run_lerobot_train(train_command(out, steps, save_freq), out, "train")
+    sl.run_lerobot_train(train_command(out, steps, save_freq), out, "train")
 
 
 # ---- held-out frames: flow and masked drafts of the same checkpoint ------------------------------------------
 
 
 def final_checkpoint(out: Path, steps: int) -> Path:
-    return vs.checkpoint_dir(out, steps)
+    return sl.checkpoint_dir(out, steps)
 
 
 @torch.no_grad()
 def measure_heldout(checkpoint: Path, out: Path, args) -> dict[str, np.ndarray]:
     """Per frame: M flow and M masked drafts (same prefix), all 2M verifier scores, the masked drafts' confidence,
     every draft's MSE to the recorded chunk (normalized units, padded steps excluded)."""
-    from verifier import chunk_error, load_policy
+    from studylib import chunk_error, load_policy
 
     policy, pre = load_policy(checkpoint, "cpu")
     model, cfg = policy.model, policy.config
-    batches = vs.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
+    batches = sl.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
     gen = torch.Generator().manual_seed(args.seed)
     M, H = args.num_drafts, cfg.chunk_size
     rec: dict[str, list] = {k: [] for k in ("flow", "masked", "scores", "confidence", "errors", "episode", "task")}
     tasks = sorted({t for b in batches for t in b["task"]})
-    for raw, batch, prefix in vs.heldout_prefixes(policy, pre, batches):
+    for raw, batch, prefix in sl.heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B, _, A = target.shape
         flow = model.draft(prefix, M, noise=torch.randn(B, M, H, A, generator=gen))  # (B, M, H, A)
@@ -193,7 +193,7 @@ def _chosen(v: dict[str, np.ndarray], weight: float | None) -> np.ndarray:
 
 def _paired(d: np.ndarray, episodes: np.ndarray) -> dict:
     lo, hi = common.bootstrap_ci(d)
-    return {"mean": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": vs.cluster_ci(d, episodes)}
+    return {"mean": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": sl.cluster_ci(d, episodes)}
 
 
 def summarize_drafters(a: dict[str, np.ndarray]) -> dict:
@@ -204,7 +204,7 @@ def summarize_drafters(a: dict[str, np.ndarray]) -> dict:
         e = v["errors"]
         random = e.mean(1)  # the expected error of one draft picked at random (= `diffusion` for that drafter)
         row = {"drafts": int(e.shape[1]), "per_draft_mse": float(random.mean()),
-               "per_draft_mse_ci95_episodes": vs.cluster_ci(random, episodes), "oracle_mse": float(e.min(1).mean())}
+               "per_draft_mse_ci95_episodes": sl.cluster_ci(random, episodes), "oracle_mse": float(e.min(1).mean())}
         idx = _chosen(v, None)
         chosen = e[np.arange(N), idx]
         chosen_err[name] = chosen
@@ -260,11 +260,11 @@ LATENCY_VARIANTS = {  # "M" is --num-drafts
 @torch.no_grad()
 def stage_latency(out: Path, args) -> dict:
     """`sample_actions` per chunk for each variant on the same frames, rotated order per frame and round."""
-    from verifier import load_policy
+    from studylib import load_policy
 
     policy, pre = load_policy(final_checkpoint(out, args.steps), "cpu")
-    batches = vs.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
-    rows = vs.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts)
+    batches = sl.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
+    rows = sl.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts)
     base = rows["flow M argmin"]["median_ms"]
     for row in rows.values():
         row["median_vs_flow_M"] = row["median_ms"] / base
@@ -287,11 +287,10 @@ def stage_sim(out: Path, args) -> dict:
     path = out / "sim.json"
     if not path.exists():
         t0 = time.perf_counter()
-        res = vs.evaluate_variants(final_checkpoint(out, args.steps), SIM_VARIANTS, args)
-        import sim_success
+        res = sl.evaluate_variants(final_checkpoint(out, args.steps), SIM_VARIANTS, args)
 
-        flat = {n: [s for t in vs.TASKS for s in res["per_task"][t][n]["successes"]] for n in SIM_VARIANTS}
-        res["paired_differences"] = {f"{x} - {y}": sim_success.paired_difference(flat[x], flat[y])
+        flat = {n: [s for t in sl.TASKS for s in res["per_task"][t][n]["successes"]] for n in SIM_VARIANTS}
+        res["paired_differences"] = {f"{x} - {y}": sl.paired_difference(flat[x], flat[y])
                                      for x in SIM_VARIANTS for y in ("flow", "masked") if x != y}
         res["wall_s"] = time.perf_counter() - t0
         common.write_json(path, res)
@@ -356,7 +355,7 @@ def render_markdown(result: dict) -> str:
                                           f"{v['median_vs_flow_M']:.2f}"] for k, v in lat["variants"].items()]), ""]
     if "sim" in result:
         sim = result["sim"]
-        lines += [f"Simulation: MetaWorld, {len(vs.TASKS)} tasks x {result['sim_episodes']} seeds (from "
+        lines += [f"Simulation: MetaWorld, {len(sl.TASKS)} tasks x {result['sim_episodes']} seeds (from "
                   f"{result['sim_start_seed']}), <= {result['sim_max_steps']} steps, same (task, seed) episodes for "
                   "every variant:", "",
                   common.markdown_table(["variant", "successes", "rate", "Wilson 95%"],
@@ -379,7 +378,7 @@ def train_summary(log: Path) -> dict:
             for line in text.splitlines() if " step:" in line and "loss:" in line]
     keys = ("step", "loss", "loss_ar", "loss_fm", "loss_mdm", "mdm_token_acc")
     return {"first": {k: rows[0].get(k) for k in keys} if rows else None,
-            "last": {k: rows[-1].get(k) for k in keys} if rows else None, "wall_s": vs._train_seconds(log)}
+            "last": {k: rows[-1].get(k) for k in keys} if rows else None, "wall_s": sl.train_seconds(log)}
 
 
 def parse_args(argv=None):
@@ -399,7 +398,7 @@ def parse_args(argv=None):
     p.add_argument("--sim-episodes", type=int, default=3, help="seeds per task (paired across variants)")
     p.add_argument("--sim-start-seed", type=int, default=1000)
     p.add_argument("--sim-max-steps", type=int, default=150)
-    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "masked_sweep")
+    p.add_argument("--results", type=Path, default=sl.RESULTS_DIR / "masked_sweep")
     return p.parse_args(argv)
 
 

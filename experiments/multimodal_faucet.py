@@ -26,9 +26,9 @@ Stages (each writes into --out; `all` runs them in order, skipping what exists):
   `--calibration` runs on seeds from `CALIBRATION_SEED` into calibration/ (never pooled into the report);
 - `calibrate`: `coherent_a1`'s threshold from a `--calibration` run of `coherent` (label-free) and an open-loop
   table of what other quantiles would have done;
-- `report`: benchmarks/results/multimodal_faucet.{json,md,png} and the README block.
+- `report`: experiments/results/multimodal_faucet.{json,md,png} and the README block.
 
-    python benchmarks/multimodal_faucet.py all [--out outputs/multimodal_faucet]
+    python experiments/multimodal_faucet.py all [--out outputs/multimodal_faucet]
 """
 
 from __future__ import annotations
@@ -50,9 +50,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla)
-import verification_sweep as vs  # noqa: E402
 
 logger = logging.getLogger("multimodal_faucet")
 SCENE = "faucet-open-v3"
@@ -156,14 +155,13 @@ def make_env(task: str = SCENE):
 
 def label_chunks(menv, raw_obs: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
     """Both experts' next `horizon` actions from the current state, {mode: (H, A)}; the env is restored."""
-    import onpolicy_verifier as ov
 
     expert = menv.expert_policy
     try:
         out = {}
         for mode in MODES:
             expert.mode = mode
-            out[mode] = ov.expert_chunk(menv, raw_obs, horizon)
+            out[mode] = sl.expert_chunk(menv, raw_obs, horizon)
         return out
     finally:
         expert.mode = None
@@ -204,10 +202,10 @@ def train_command(out: Path, steps: int, save_freq: int) -> list[str]:
 
 
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
-    if vs.checkpoint_dir(out, steps).exists():
-        print(f"train: {vs.checkpoint_dir(out, steps)} exists, kept")
+    if sl.checkpoint_dir(out, steps).exists():
+        print(f"train: {sl.checkpoint_dir(out, steps)} exists, kept")
         return
-    vs._run_lerobot_train(train_command(out, steps, save_freq), out, "train")
+    sl.run_lerobot_train(train_command(out, steps, save_freq), out, "train")
 
 
 def head_dir(out: Path, budget: int) -> Path:
@@ -218,22 +216,21 @@ def stage_head(out: Path, args) -> None:
     """The learned verification head (`verify_head=value`) trained alone on the demonstrations, as
     verify_extensions.py does on the sweep: it learns each draft's error to the *recorded* chunk, whose mode the
     observation does not show. Saved as a checkpoint with the same drafter (<out>/head/<budget>)."""
-    import verify_extensions as ve
 
     budget = args.budget or args.steps
-    dest, ckpt = head_dir(out, budget), vs.checkpoint_dir(out, budget)
+    dest, ckpt = head_dir(out, budget), sl.checkpoint_dir(out, budget)
     if dest.exists():
         print(f"head: {dest} exists, kept")
         return
     torch.manual_seed(args.seed)
-    policy, pre, post = ve.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
+    policy, pre, post = sl.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
     policy.train()
-    ds = ve.demo_chunks(out, episode_split()[0], policy.config.chunk_size, repo_id=REPO_ID)
+    ds = sl.demo_chunks(out, episode_split()[0], policy.config.chunk_size, repo_id=REPO_ID)
     loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=1, drop_last=True,
                                          generator=torch.Generator().manual_seed(args.seed))
     t0 = time.perf_counter()
-    history, _ = ve.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head @ {budget}")
-    ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+    history, _ = sl.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head @ {budget}")
+    sl.save_head_checkpoint(policy, pre, post, dest, ckpt)
     log = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size, "history": history,
            "wall_s": time.perf_counter() - t0}
     common.write_json(dest.parent / "train_log.json", log)
@@ -254,22 +251,28 @@ def threshold_path(out: Path, budget: int) -> Path:
     return out / "calibration" / f"{budget:06d}" / "threshold.json"
 
 
-def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail_d: torch.Tensor | None) -> dict[str, int]:
-    """Each draft-picking rule's index among drafts (1, M, H, A); err (M,): each draft's nearest-mode error;
-    tail_d (M,): each draft's `coherence_distances` to the executed chunk's unexecuted steps (None at an
-    episode's first chunk)."""
-    from lerobot_policy_advla.verifier import consensus_scores, select_drafts
+def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail: torch.Tensor | None) -> dict[str, int]:
+    """Each draft-picking rule's index among drafts (1, M, H, A), every policy rule through the policy's own
+    selection registry (`selection.rule_for(name).pick`); err (M,): each draft's nearest-mode error (the oracle);
+    tail (1, T, A): the executed chunk's unexecuted steps, normalized (None at an episode's first chunk)."""
+    from lerobot_policy_advla.selection import Candidates, rule_for
+    from lerobot_policy_advla.verifier import consensus_scores
 
     scores = model.verify(prefix, drafts)  # (1, M): each draft's own score (drafts are independent rows)
-    paper = int(select_drafts(scores, "argmin").index[0])  # the policy's `adv` rule
-    out = {"first": 0, "paper": paper, "consensus": int(consensus_scores(drafts)[0].argmax()),
+
+    def pick(rule: str, m: int = drafts.shape[1], ranking: torch.Tensor = scores, rest=None) -> int:
+        """`rule`'s pick among the first m drafts, ranked by `ranking` (1, M), with the chunk's `rest` (tail)."""
+        c = Candidates(drafts[:, :m], scores=ranking[:, :m], tail=rest)
+        return int(rule_for(rule).pick(c, model.config).index[0])
+
+    out = {"first": pick("first"), "paper": pick("argmin"),  # `diffusion`'s draft; the policy's `adv` rule
+           "consensus": pick("argmin", ranking=consensus_scores(drafts)),  # the draft nearest the others
            "oracle": int(err.argmin())}
     # backward coherence (BID-style): the draft that continues what the last chunk would have done next; the
     # episode's first chunk has no past, so the verifier picks it. With M = m: the same rule on the first m drafts
     for name, m in (("coherent", drafts.shape[1]), *((f"coherent_m{m}", m) for m in FEWER_DRAFTS)):
         if m <= drafts.shape[1]:
-            out[name] = (int(select_drafts(scores[:, :m], "argmin").index[0]) if tail_d is None
-                         else int(tail_d[:m].argmin()))  # a draft's distance does not depend on the others
+            out[name] = pick("coherent", m, rest=tail)
     if model.verify_head is not None:  # the head alone (`verify_lm=false`): lowest predicted error
         out["head"] = int(model.verify_head(drafts, prefix.head_context)[0].argmin())
     return out
@@ -278,9 +281,9 @@ def picks(model, prefix, drafts: torch.Tensor, err: np.ndarray, tail_d: torch.Te
 @torch.no_grad()
 def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]:
     """One episode executing `args.follow`'s chunk; per chunk boundary every rule's nearest-mode error."""
-    import onpolicy_verifier as ov
 
     from lerobot_policy_advla.demo.metaworld_data import _reset
+    from lerobot_policy_advla.selection import rule_for
     from lerobot_policy_advla.verifier import coherence_distances
 
     cfg, model = policy.config, policy.model
@@ -289,8 +292,8 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
     gen = torch.Generator().manual_seed(seed)
     rows, success, step, tail = [], False, 0, None
     while step < args.max_steps and not success:
-        batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, INSTRUCTION))
-        prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+        batch = pre(sl.policy_batch(sl.render_u8(menv, raw_obs, args.image_size), raw_obs, INSTRUCTION))
+        prefix = model.prefill(*policy.prepare_inputs(batch))
         noise = torch.randn(1, M, H, A, generator=gen)
         drafts = model.draft(prefix, M, noise=noise)  # (1, M, H, A)
         raw = post(drafts[0]).numpy()  # (M, H, A) raw action units
@@ -300,7 +303,7 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
         mean = raw.mean(0)  # (H, A)
         mean_per_mode = np.array([((mean - labels[m]) ** 2).mean() for m in MODES])
         tail_d = None if tail is None else coherence_distances(drafts, tail[None])[0]  # (M,) distance to the plan
-        chosen = picks(model, prefix, drafts, err, tail_d)
+        chosen = picks(model, prefix, drafts, err, None if tail is None else tail[None])
         extra = {"draft_modes": [MODES[i] for i in near]}
         if tail_d is not None:  # what `calibrate` reads
             extra["tail_d"] = tail_d.tolist()
@@ -310,7 +313,8 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
                 chosen[name], extra[f"drafted {name}"] = chosen["coherent"], M
             else:
                 cfg.coherence_threshold = threshold
-                a = model._sample_coherent_adaptive(prefix, M, tail[None], noise=noise)
+                accept = rule_for("coherent").adaptive_test(cfg, tail[None])  # the policy's adaptive-M test
+                a = model.sample_adaptive(prefix, M, accept, noise=noise, coherence_tail=tail[None])
                 chosen[name], extra[f"drafted {name}"] = int(a.chosen[0]), int(a.num_drafted[0])
         row = {"step": step, "random": float(err.mean()), "mean": float(mean_per_mode.min()), **extra,
                "open_share": float((near == 0).mean()), "mode_gap": float(((labels["open"] - labels["close"]) ** 2).mean()),
@@ -319,7 +323,7 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
         rows.append(row)
         chunk = mean if args.follow == "mean" else raw[chosen[args.follow]]
         tail = (drafts[0].mean(0) if args.follow == "mean" else drafts[0, chosen[args.follow]])[cfg.n_action_steps:]
-        raw_obs, n, success = ov.execute(menv, raw_obs, chunk[: cfg.n_action_steps])
+        raw_obs, n, success = sl.execute(menv, raw_obs, chunk[: cfg.n_action_steps])
         step += n
     d = goal_distances(menv._env)
     executed = [r[f"mode {args.follow}"] for r in rows]
@@ -332,10 +336,10 @@ def rollout(policy, pre, post, menv, seed: int, args) -> tuple[list[dict], dict]
 def stage_eval(out: Path, args) -> dict:
     from lerobot.policies.factory import make_pre_post_processors
     from tqdm import tqdm
-    from verifier import load_policy
+    from studylib import load_policy
 
     budget = args.budget or args.steps
-    ckpt = head_dir(out, budget) if args.follow == "head" else vs.checkpoint_dir(out, budget)
+    ckpt = head_dir(out, budget) if args.follow == "head" else sl.checkpoint_dir(out, budget)
     if not ckpt.exists():
         raise FileNotFoundError(f"no checkpoint at {ckpt}: run the train stage (or pass --budget of a saved step)")
     start = CALIBRATION_SEED if args.calibration else args.start_seed
@@ -363,7 +367,7 @@ def stage_eval(out: Path, args) -> dict:
     for rule in (r for r in (*FOLLOW, "random") if r in a):
         d = a[rule] - a["random"]
         rules[rule] = {"mse": float(a[rule].mean()), "minus_random": float(d.mean()),
-                       "ci95_episodes": vs.cluster_ci(d, a["episode"])}
+                       "ci95_episodes": sl.cluster_ci(d, a["episode"])}
     summary = {"budget": budget, "follow": args.follow, "follow_text": FOLLOW[args.follow], "checkpoint": str(ckpt),
                "coherence_thresholds": args.coherence_thresholds,
                "episodes": episodes, "successes": sum(e["success"] for e in episodes), "chunks": len(rows),
@@ -447,10 +451,10 @@ def stage_latency(out: Path, args) -> dict:
     after the first (tail given, so no verify pass) at those M and with adaptive M, its first draft accepted
     or not; an episode's first chunk costs what `adv (paper)` at its M does (`episode_latency`)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from verifier import load_policy
+    from studylib import load_policy
 
     budget = args.budget or args.steps
-    policy, pre = load_policy(vs.checkpoint_dir(out, budget), "cpu")
+    policy, pre = load_policy(sl.checkpoint_dir(out, budget), "cpu")
     cfg = policy.config
     ds = LeRobotDataset(REPO_ID, root=out / "dataset", episodes=episode_split()[1])
     batches = []
@@ -460,7 +464,7 @@ def stage_latency(out: Path, args) -> dict:
                         if k in ("observation.image", "observation.state", "task")})
     tail = torch.zeros(1, cfg.chunk_size - cfg.n_action_steps, cfg.action_feature.shape[0])
     info = common.machine_info("cpu")
-    rows = vs.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts,
+    rows = sl.time_variants(policy, pre, batches, LATENCY_VARIANTS, args.latency_rounds, args.num_drafts,
                             sample_kwargs={k: {"coherence_tail": tail} for k in LATENCY_VARIANTS if "later" in k})
     base = rows["diffusion"]["median_ms"]
     for r in rows.values():
@@ -474,7 +478,7 @@ def stage_latency(out: Path, args) -> dict:
 
 # ---- report ------------------------------------------------------------------------------------------------
 
-README_BEGIN = "<!-- MULTIMODAL-FAUCET:BEGIN (benchmarks/multimodal_faucet.py report) -->"
+README_BEGIN = "<!-- MULTIMODAL-FAUCET:BEGIN (experiments/multimodal_faucet.py report) -->"
 README_END = "<!-- MULTIMODAL-FAUCET:END -->"
 BASELINE = "first"  # `diffusion`: every difference is against one draft, executed unverified
 
@@ -518,13 +522,12 @@ def pool_runs(a: dict, b: dict) -> dict:
 def budget_summary(runs: dict[str, dict]) -> dict:
     """Success of each executed rule over the seeds it ran, paired differences over the seeds both rules ran
     (by seed, never by position), and the ranking over every run's chunks."""
-    import sim_success
 
     success, diffs, modes = {}, {}, {}
     by_seed = {f: {e["seed"]: e for e in r["episodes"]} for f, r in runs.items()}
     for f in (f for f in FOLLOW if f in runs):
         eps = [by_seed[f][s] for s in sorted(by_seed[f])]
-        success[f] = sim_success.mode_row([e["success"] for e in eps], runs[f]["seconds"],
+        success[f] = sl.mode_row([e["success"] for e in eps], runs[f]["seconds"],
                                           seeds=[min(by_seed[f]), max(by_seed[f])])
         modes[f] = {"turned_open": sum(e["turned"] == "open" for e in eps),
                     "turned_close": sum(e["turned"] == "close" for e in eps),
@@ -541,11 +544,11 @@ def budget_summary(runs: dict[str, dict]) -> dict:
     for b in (BASELINE, "mean"):  # every rule against one unverified draft, and every selection against the mean
         for f in (f for f in FOLLOW if f in runs and b in runs and f not in (b, BASELINE)):
             seeds = sorted(set(by_seed[f]) & set(by_seed[b]))
-            diffs[f"{f} - {b}"] = sim_success.paired_difference(
+            diffs[f"{f} - {b}"] = sl.paired_difference(
                 [by_seed[f][s]["success"] for s in seeds], [by_seed[b][s]["success"] for s in seeds])
     for f in (f for f in runs if f.startswith("coherent_") and "coherent" in runs):  # fewer drafts vs fixed M
         seeds = sorted(set(by_seed[f]) & set(by_seed["coherent"]))
-        diffs[f"{f} - coherent"] = sim_success.paired_difference(
+        diffs[f"{f} - coherent"] = sl.paired_difference(
             [by_seed[f][s]["success"] for s in seeds], [by_seed["coherent"][s]["success"] for s in seeds])
     rows = [{**x, "cluster": i * 10_000 + x["episode"]} for i, r in enumerate(runs.values()) for x in r["rows"]]
     a = {k: np.array([x[k] for x in rows]) for k in ("random", "cluster", "open_share")}
@@ -557,7 +560,7 @@ def budget_summary(runs: dict[str, dict]) -> dict:
         d = np.array([x[rule] - x["random"] for x in sub])
         split = [x for x in sub if 0 < x["open_share"] < 1 and x["open_share"] != 0.5]
         ranking[rule] = {"mse": float(np.mean([x[rule] for x in sub])), "minus_random": float(d.mean()),
-                         "ci95_episodes": vs.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub),
+                         "ci95_episodes": sl.cluster_ci(d, np.array([x["cluster"] for x in sub])), "chunks": len(sub),
                          # where the drafts split between the modes: how often the pick is on the drafts' majority
                          "majority_mode_share": float(np.mean([(x[f"mode {rule}"] == "open") == (x["open_share"] > 0.5)
                                                                for x in split])) if split else float("nan")}
@@ -579,13 +582,11 @@ def stage_report(out: Path, args) -> dict:
     if (out / "latency.json").exists():
         result["latency"] = json.loads((out / "latency.json").read_text())
         result["episode_latency"] = episode_latency(result)
-    stem = common.RESULTS_DIR / "multimodal_faucet"
+    stem = sl.RESULTS_DIR / "multimodal_faucet"
     common.write_outputs(stem, result, render_markdown(result))
     plot(result, stem.with_suffix(".png"))
     if args.readme:
-        from report import replace_between
-
-        replace_between(args.readme, README_BEGIN, README_END, readme_summary(result))
+        sl.write_block(args.readme, README_BEGIN, README_END, readme_summary(result))
     return result
 
 
@@ -621,7 +622,7 @@ def ranking_table(b: dict) -> str:
 
 def render_markdown(r: dict) -> str:
     rec = r["recording"]
-    out = ["# Two-way faucet: draft-and-verify on multimodal demonstrations (`benchmarks/multimodal_faucet.py`)", "",
+    out = ["# Two-way faucet: draft-and-verify on multimodal demonstrations (`experiments/multimodal_faucet.py`)", "",
            f"Machine (the first eval run's; every run's commit and load: the last table): "
            f"{common.machine_line(r['machine'])}.", "",
            f"Recording: {rec['episodes']} episodes ({rec['modes'].count('open')} open, {rec['modes'].count('close')} "
@@ -664,7 +665,8 @@ def episode_latency(r: dict) -> dict:
     """For each `coherent` rule run at the latency budget: the mean latency of an executed chunk over its episodes,
     (first-chunk median + (k - 1) * later-chunk median) / k with k its mean chunks per episode."""
     lat = r.get("latency")
-    b = (r.get("budgets") or {}).get(lat["budget"]) if lat else None
+    budgets = {int(k): v for k, v in (r.get("budgets") or {}).items()}  # int keys, or str from the JSON
+    b = budgets.get(int(lat["budget"])) if lat else None
     if not b:
         return {}
     v, base, out = lat["variants"], lat["variants"]["diffusion"]["median_ms"], {}
@@ -708,7 +710,7 @@ def readme_summary(r: dict) -> str:
     rank = [f"{b} steps: " + ", ".join(f"`{k}` {_mse_ci(v)}" for k, v in r["budgets"][b]["ranking"].items())
             for b in budgets]
     return "\n".join([
-        f"[Full report](benchmarks/results/multimodal_faucet.md) (every eval file's commit and load); machine of the "
+        f"[Full report](../experiments/results/multimodal_faucet.md) (every eval file's commit and load); machine of the "
         f"first eval run: {common.machine_line(r['machine'])}.", "",
         "Closed loop on the same evaluation seeds for every rule (the first M = 8 drafts of each chunk come from the "
         "same noise per seed), paired by seed:", "", common.markdown_table(header, rows), "",
@@ -759,7 +761,6 @@ def plot(r: dict, path: Path) -> None:
 
 
 def parse_args(argv=None):
-    import verify_extensions as ve
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stage", choices=["record", "train", "head", "eval", "calibrate", "latency", "report", "all"])
@@ -778,9 +779,9 @@ def parse_args(argv=None):
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--latency-frames", type=int, default=32)
     p.add_argument("--latency-rounds", type=int, default=3)
-    ve.add_head_training_args(p)
-    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
-                   help="README whose MULTIMODAL-FAUCET block `report` rewrites ('' to skip)")
+    sl.add_head_training_args(p)
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=sl.FINDINGS,
+                   help="the file (docs/findings.md) whose MULTIMODAL-FAUCET block `report` rewrites ('' to skip)")
     return p.parse_args(argv)
 
 

@@ -23,9 +23,9 @@ head, steps, batch, learning rate and seed trained on the demonstrations alone.
              eval_policy on the sweep's (task, seed) episodes (its `sim` protocol, fast renderer)
     report   the sim rows beside the stored `adv` / `diffusion` / draft-mean rows of the same 80 episodes (the sweep's
              seeds 1000-1004 and sweep_seeds' 1005-1019), paired by (task, seed); the closed-loop rows of every
-             `rank --follow` run; benchmarks/results/onpolicy_head_<steps>.{json,md,png} and the README block
+             `rank --follow` run; experiments/results/onpolicy_head_<steps>.{json,md,png} and the README block
 
-    python benchmarks/onpolicy_head.py collect|train|rank|sim|report [--steps 1200]
+    python experiments/onpolicy_head.py collect|train|rank|sim|report [--steps 1200]
 """
 
 from __future__ import annotations
@@ -45,10 +45,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import onpolicy_verifier as ov  # noqa: E402
-import verification_sweep as vs  # noqa: E402
-import verify_extensions as ve  # noqa: E402
 
 HEADS = ("consensus", "demos", "dagger", "dagger2")  # consensus: an untrained head, i.e. its prior alone
 COLLECT_FILES = {1: "onpolicy.npz", 2: "onpolicy_round2.npz"}  # DAgger rounds: 1 rolls out the checkpoint, 2 the dagger head
@@ -78,18 +76,18 @@ def collect_episode(policy, pre, post, menv, task_desc: str, seed: int, args, *,
     gen = torch.Generator().manual_seed(seed)
     samples, queue, success, step = [], [], False, 0
     while step < args.max_steps and not success:
-        image = ov.render_u8(menv, raw_obs, args.image_size) if (not queue or step % args.label_every == 0) else None
+        image = sl.render_u8(menv, raw_obs, args.image_size) if (not queue or step % args.label_every == 0) else None
         if step % args.label_every == 0:
             samples.append({"image": image, "state": raw_obs[:4].astype(np.float32), "step": step,
-                            "label": ov.expert_chunk(menv, raw_obs, H).astype(np.float32)})
+                            "label": sl.expert_chunk(menv, raw_obs, H).astype(np.float32)})
         if not queue:
-            batch = pre(ov.policy_batch(image, raw_obs, task_desc))
-            prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+            batch = pre(sl.policy_batch(image, raw_obs, task_desc))
+            prefix = model.prefill(*policy.prepare_inputs(batch))
             drafts = model.draft(prefix, args.num_drafts, noise=torch.randn(1, args.num_drafts, H, A, generator=gen))
             idx = 0 if pick == "first" else int((model.verify(prefix, drafts) if pick == "paper" else
                                                  -model.verify_head(drafts, prefix.head_context))[0].argmax())
             queue = list(post(drafts[0]).numpy()[idx][: cfg.n_action_steps])
-        raw_obs, n, success = ov.execute(menv, raw_obs, [queue.pop(0)])
+        raw_obs, n, success = sl.execute(menv, raw_obs, [queue.pop(0)])
         step += n
     return samples, success
 
@@ -98,7 +96,7 @@ def stage_collect(args) -> dict:
     from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
     from tqdm import tqdm
-    from verifier import load_policy
+    from studylib import load_policy
 
     from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
 
@@ -107,15 +105,15 @@ def stage_collect(args) -> dict:
                          f"overlaps the evaluation seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}")
     # round 1: the sweep checkpoint, verified draft on even seeds and first draft on odd ones; round 2: the round-1
     # (dagger) head's own picks, i.e. the states the deployed rule visits
-    ckpt = vs.checkpoint_dir(args.out, args.steps) if args.round == 1 else head_checkpoint(args, "dagger")
+    ckpt = sl.checkpoint_dir(args.out, args.steps) if args.round == 1 else head_checkpoint(args, "dagger")
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     rec: dict[str, list] = {k: [] for k in ("image", "state", "label", "step", "task", "episode")}
     episodes, t0 = [], time.perf_counter()
-    bar = tqdm(total=len(vs.TASKS) * args.collect_episodes, desc="collect")
-    for task in vs.TASKS:
+    bar = tqdm(total=len(sl.TASKS) * args.collect_episodes, desc="collect")
+    for task in sl.TASKS:
         menv = _make_recording_env(task)
-        if not ov.restore_is_exact(menv, args.collect_seed, policy.config.chunk_size):
+        if not sl.restore_is_exact(menv, args.collect_seed, policy.config.chunk_size):
             raise RuntimeError(f"{task}: labelling twice from one state gave two chunks; the snapshot misses state")
         for seed in range(args.collect_seed, args.collect_seed + args.collect_episodes):
             samples, ok = collect_episode(policy, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args,
@@ -187,8 +185,8 @@ def mixture_loader(parts: list, shares: list[float], *, batch_size: int, num_sam
 
 
 def stage_train(args) -> dict:
-    train_eps, _ = vs.episode_split()
-    ckpt = vs.checkpoint_dir(args.out, args.steps)
+    train_eps, _ = sl.episode_split()
+    ckpt = sl.checkpoint_dir(args.out, args.steps)
     logs = {}
     for name in args.heads:
         dest = head_checkpoint(args, name)
@@ -196,14 +194,14 @@ def stage_train(args) -> dict:
             logs[name] = json.loads((dest.parent / "train_log.json").read_text())
             continue
         torch.manual_seed(args.seed)
-        policy, pre, post = ve.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
+        policy, pre, post = sl.load_with_head(ckpt, verify_head_only=True, verify_head_train_drafts=args.head_train_drafts)
         if name == "consensus":  # no training: the head's prior alone
-            ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+            sl.save_head_checkpoint(policy, pre, post, dest, ckpt)
             logs[name] = {"steps": 0, "history": []}
             common.write_json(dest.parent / "train_log.json", logs[name])
             continue
         policy.train()
-        demos = Keys(ve.demo_chunks(args.out, train_eps, policy.config.chunk_size))
+        demos = Keys(sl.demo_chunks(args.out, train_eps, policy.config.chunk_size))
         parts, shares = [demos], [1.0]
         if name in ("dagger", "dagger2"):  # dagger2: both rounds' states, half each of the on-policy share
             rounds = [COLLECT_FILES[1]] if name == "dagger" else list(COLLECT_FILES.values())
@@ -212,8 +210,8 @@ def stage_train(args) -> dict:
         loader = mixture_loader(parts, shares, batch_size=args.batch_size, num_samples=args.head_steps * args.batch_size,
                                 seed=args.seed)
         t0 = time.perf_counter()
-        history, params = ve.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head {name}")
-        ve.save_head_checkpoint(policy, pre, post, dest, ckpt)
+        history, params = sl.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr, desc=f"head {name}")
+        sl.save_head_checkpoint(policy, pre, post, dest, ckpt)
         logs[name] = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size,
                       "train_drafts": args.head_train_drafts, "sources": [type(p).__name__ for p in parts],
                       "shares": shares, "wall_s": time.perf_counter() - t0, "history": history,
@@ -247,23 +245,22 @@ def rank_episode(pols: dict, pre, post, menv, task_desc: str, seed: int, args) -
     gen = torch.Generator().manual_seed(seed)
     rows, success, step = [], False, 0
     while step < args.max_steps and not success:
-        batch = pre(ov.policy_batch(ov.render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
-        ids = dag._prompt(batch)
-        prefixes = {n: p.model.prefill(p._images(batch), *ids) for n, p in pols.items()}
+        batch = pre(sl.policy_batch(sl.render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
+        prefixes = {n: p.model.prefill(*p.prepare_inputs(batch)) for n, p in pols.items()}  # heads of one checkpoint
         drafts = model.draft(prefixes["dagger"], M, noise=torch.randn(1, M, H, A, generator=gen))  # (1, M, H, A)
         scores = {"perplexity (paper)": model.verify(prefixes["dagger"], drafts)[0]}
         for n, p in pols.items():
             scores[f"head {n}"] = -p.model.verify_head(drafts, prefixes[n].head_context)[0]
         raw = post(drafts[0]).numpy()  # (M, H, A)
-        label = ov.expert_chunk(menv, raw_obs, H)
+        label = sl.expert_chunk(menv, raw_obs, H)
         err = ((raw - label[None]) ** 2).mean((1, 2))  # (M,)
         row = {"random": float(err.mean()), "oracle": float(err.min()), "step": step,
                "mean": float(((raw.mean(0) - label) ** 2).mean())}
         for n, s in scores.items():
             row[n] = float(err[int(s.argmax())])
-            row[f"rho {n}"] = ov._spearman(s.numpy(), -err)
+            row[f"rho {n}"] = sl.spearman(s.numpy(), -err)
         rows.append(row)
-        raw_obs, n, success = ov.execute(menv, raw_obs, executed(args.follow, raw, err, scores)[: cfg.n_action_steps])
+        raw_obs, n, success = sl.execute(menv, raw_obs, executed(args.follow, raw, err, scores)[: cfg.n_action_steps])
         step += n
     return rows, success
 
@@ -288,7 +285,7 @@ def stage_rank(args) -> dict:
     from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
     from tqdm import tqdm
-    from verifier import load_policy
+    from studylib import load_policy
 
     from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
 
@@ -301,8 +298,8 @@ def stage_rank(args) -> dict:
         same_drafter(pols[name], pols["dagger"])
     _, post = make_pre_post_processors(pols["dagger"].config, pretrained_path=str(head_checkpoint(args, "dagger")))
     rows, episodes, t0 = [], [], time.perf_counter()
-    bar = tqdm(total=len(vs.TASKS) * args.eval_episodes, desc="rank")
-    for task in vs.TASKS:
+    bar = tqdm(total=len(sl.TASKS) * args.eval_episodes, desc="rank")
+    for task in sl.TASKS:
         menv = _make_recording_env(task)
         for seed in range(args.eval_seed, args.eval_seed + args.eval_episodes):
             r, ok = rank_episode(pols, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args)
@@ -316,16 +313,16 @@ def stage_rank(args) -> dict:
     for n in ["perplexity (paper)", *(f"head {h}" for h in pols)]:
         d = a[n] - a["random"]
         rules[n] = {"mse": float(a[n].mean()), "minus_random": float(d.mean()),
-                    "ci95_episodes": vs.cluster_ci(d, a["episode"]),
+                    "ci95_episodes": sl.cluster_ci(d, a["episode"]),
                     "mean_minus_chosen": float((a["mean"] - a[n]).mean()),
-                    "mean_minus_chosen_ci95": vs.cluster_ci(a["mean"] - a[n], a["episode"]),
+                    "mean_minus_chosen_ci95": sl.cluster_ci(a["mean"] - a[n], a["episode"]),
                     "rank_corr_score_vs_minus_error": float(np.nanmean(a[f"rho {n}"]))}
     pairs = [(x, y) for x, y in (("dagger", "demos"), ("dagger2", "dagger"), ("dagger2", "demos")) if x in pols]
     diffs = {f"head {x} - head {y}": a[f"head {x}"] - a[f"head {y}"] for x, y in pairs}
     summary = {"follow": args.follow, "follow_text": FOLLOW[args.follow], "chunks": len(rows), "episodes": episodes,
                "successes": sum(e["success"] for e in episodes), "seconds": time.perf_counter() - t0,
                "mse": {k: float(a[k].mean()) for k in ("random", "mean", "oracle")}, "rules": rules,
-               "head_differences": {k: {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, a["episode"])}
+               "head_differences": {k: {"mean": float(d.mean()), "ci95_episodes": sl.cluster_ci(d, a["episode"])}
                                     for k, d in diffs.items()},
                "machine": common.finish_machine_info(info)}
     common.write_json(work_dir(args) / f"rank_{args.follow}.json", summary)
@@ -345,7 +342,7 @@ def stage_sim(args) -> None:
         t0 = time.perf_counter()
         sim_args = argparse.Namespace(sim_episodes=args.eval_episodes, sim_start_seed=args.eval_seed,
                                       sim_max_steps=args.max_steps)
-        res = vs.evaluate_variants(head_checkpoint(args, name), {f"head {name}": HEAD_VARIANT}, sim_args)
+        res = sl.evaluate_variants(head_checkpoint(args, name), {f"head {name}": HEAD_VARIANT}, sim_args)
         common.write_json(path, res)
         m = res["modes"][f"head {name}"]
         print(f"sim head {name}: {m['successes']}/{m['episodes']} ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -369,12 +366,11 @@ def by_seed(results: list[dict]) -> dict[str, dict[str, dict[int, bool]]]:
 def paired_rows(table: dict, names: list[str], baselines=("diffusion", "adv")) -> tuple[dict, dict]:
     """Success rows and the paired differences of every name against each of `baselines`, over the (task, seed)
     episodes every name ran (the intersection; its size is in every row)."""
-    import sim_success
 
     keys = sorted(set.intersection(*[{(t, s) for t, c in table[n].items() for s in c} for n in names]))
     flat = {n: [table[n][t][s] for t, s in keys] for n in names}
-    rows = {n: sim_success.mode_row(flat[n], float("nan")) for n in names}
-    diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
+    rows = {n: sl.mode_row(flat[n], float("nan")) for n in names}
+    diffs = {f"{a} - {b}": sl.paired_difference(flat[a], flat[b])
              for a in names for b in baselines if b in names and a != b and a not in baselines[:1]}
     return rows, diffs
 
@@ -397,24 +393,22 @@ def stage_report(args) -> dict:
               "rank": ranking_run(work), "closed_loop": closed_loop(work),
               "sim": {"modes": rows, "paired_differences": diffs}, "command": " ".join(["python", *sys.argv]),
               "machine": common.finish_machine_info(info)}
-    stem = common.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
+    stem = sl.RESULTS_DIR / f"onpolicy_head_{args.steps:06d}"
     common.write_outputs(stem, result, render_markdown(result))
     plot(result, stem.with_suffix(".png"))
     if args.readme:
-        from report import replace_between
-
-        replace_between(args.readme, README_BEGIN, README_END, readme_summary(result, stem))
+        sl.write_block(args.readme, README_BEGIN, README_END, readme_summary(result, stem))
     return result
 
 
-README_BEGIN, README_END = "<!-- ONPOLICY-HEAD:BEGIN (benchmarks/onpolicy_head.py report) -->", "<!-- ONPOLICY-HEAD:END -->"
+README_BEGIN, README_END = "<!-- ONPOLICY-HEAD:BEGIN (experiments/onpolicy_head.py report) -->", "<!-- ONPOLICY-HEAD:END -->"
 
 
 def readme_summary(r: dict, stem: Path) -> str:
     """The README block: ranking on policy-visited states, success in both harnesses, paired differences."""
     ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
     pts = lambda d: f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"  # noqa: E731
-    rel = stem.relative_to(common.REPO_ROOT).as_posix()
+    rel = Path(os.path.relpath(stem, sl.FINDINGS.parent)).as_posix()  # the link from docs/findings.md
     out = [f"Checkpoint at {r['steps']} steps of the verification sweep; heads trained alone (the same drafter in "
            f"every row); [full report]({rel}.md), machine: {common.machine_line(r['machine'])}.", ""]
     k = r["rank"]
@@ -574,10 +568,10 @@ def parse_args(argv=None):
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--image-size", type=int, default=128)
-    ve.add_head_training_args(p)
+    sl.add_head_training_args(p)
     p.add_argument("--onpolicy-share", type=float, default=0.5)
-    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=common.REPO_ROOT / "README.md",
-                   help="README whose ONPOLICY-HEAD block `report` rewrites ('' to skip)")
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=sl.FINDINGS,
+                   help="the file (docs/findings.md) whose ONPOLICY-HEAD block `report` rewrites ('' to skip)")
     p.add_argument("--follow", choices=list(FOLLOW), default="dagger",
                    help="rank: which chunk is executed (its successes feed the report's closed-loop table)")
     return p.parse_args(argv)

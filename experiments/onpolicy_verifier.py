@@ -16,7 +16,7 @@ Per chunk, raw action units: chosen (paper argmin) / random (mean over drafts) /
 chosen - random and mean - chosen paired, 95% CI over episodes; also the rank correlation of the score with the
 error. Same seeds and tasks as the sweep's `sim` stage.
 
-    python benchmarks/onpolicy_verifier.py --steps 1200 [--follow adv|diffusion] [--episodes 5]
+    python experiments/onpolicy_verifier.py --steps 1200 [--follow adv|diffusion] [--episodes 5]
 """
 
 from __future__ import annotations
@@ -34,63 +34,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import verification_sweep as vs  # noqa: E402
-
-
-class Snapshot:
-    """The raw MetaWorld env's full integration state plus the Python attributes `step` reads and writes."""
-
-    ATTRS = ("_prev_obs", "_last_stable_obs", "curr_path_length", "_did_see_sim_exception")
-
-    def __init__(self, env):
-        import mujoco
-
-        self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        self.state = np.empty(mujoco.mj_stateSize(env.model, self.spec))
-        mujoco.mj_getState(env.model, env.data, self.state, self.spec)
-        self.attrs = {a: _copy(getattr(env, a)) for a in self.ATTRS if hasattr(env, a)}
-
-    def restore(self, env) -> None:
-        import mujoco
-
-        mujoco.mj_setState(env.model, env.data, self.state, self.spec)
-        mujoco.mj_forward(env.model, env.data)
-        for a, v in self.attrs.items():
-            setattr(env, a, _copy(v))
-
-
-def _copy(v):
-    return v.copy() if isinstance(v, np.ndarray) else v
-
-
-def expert_chunk(menv, raw_obs: np.ndarray, horizon: int) -> np.ndarray:
-    """The scripted expert's next `horizon` actions from the current state (clipped, as recorded); env restored."""
-    from lerobot_policy_advla.demo.metaworld_data import _expert_action
-
-    env = menv._env
-    snap = Snapshot(env)
-    obs, actions = raw_obs, []
-    for _ in range(horizon):
-        a = _expert_action(menv, obs)
-        actions.append(a)
-        obs, *_ = env.step(a)
-    snap.restore(env)
-    return np.stack(actions)  # (H, A)
-
-
-def render_u8(menv, raw_obs: np.ndarray, image_size: int) -> np.ndarray:
-    """The policy's camera frame of the current state as the demo recorder stores it: (3, S, S) uint8."""
-    from lerobot_policy_advla.demo.metaworld_data import policy_image, to_uint8_hwc
-
-    pixels = menv._format_raw_obs(raw_obs)["pixels"]
-    return np.ascontiguousarray(to_uint8_hwc(policy_image(pixels, image_size)).transpose(2, 0, 1))
-
-
-def policy_batch(image_u8: np.ndarray, raw_obs: np.ndarray, task_desc: str) -> dict:
-    """One unnormalized observation batch (B = 1) in the recorded dataset's keys, for the policy's preprocessor."""
-    return {"observation.image": torch.from_numpy(image_u8).float()[None] / 255,
-            "observation.state": torch.from_numpy(raw_obs[:4]).float()[None], "task": [task_desc]}
 
 
 @torch.no_grad()
@@ -104,51 +49,22 @@ def rollout(policy, pre, post, menv, task_desc: str, seed: int, args) -> tuple[l
     gen = torch.Generator().manual_seed(seed)
     rows, success, step = [], False, 0
     while step < args.max_steps and not success:
-        batch = pre(policy_batch(render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
-        prefix = model.prefill(policy._images(batch), *policy._prompt(batch))
+        batch = pre(sl.policy_batch(sl.render_u8(menv, raw_obs, args.image_size), raw_obs, task_desc))
+        prefix = model.prefill(*policy.prepare_inputs(batch))
         drafts = model.draft(prefix, M, noise=torch.randn(1, M, H, cfg.action_feature.shape[0], generator=gen))
         scores = model.verify(prefix, drafts)[0]  # (M,)
         raw = post(drafts[0]).numpy()  # (M, H, A) raw action units
-        label = expert_chunk(menv, raw_obs, H)  # (H, A)
+        label = sl.expert_chunk(menv, raw_obs, H)  # (H, A)
         err = ((raw - label[None]) ** 2).mean((1, 2))  # (M,)
         mean_err = float(((raw.mean(0) - label) ** 2).mean())
         chosen = int(scores.argmax())
         rows.append({"chosen": float(err[chosen]), "random": float(err.mean()), "mean": mean_err,
                      "oracle": float(err.min()), "first": float(err[0]), "step": step,
-                     "spread": float(draft_spread(drafts)[0]), "rho": _spearman(scores.numpy(), -err)})
+                     "spread": float(draft_spread(drafts)[0]), "rho": sl.spearman(scores.numpy(), -err)})
         chunk = raw[chosen] if args.follow == "adv" else raw[0]
-        raw_obs, n, success = execute(menv, raw_obs, chunk[:n_exec])
+        raw_obs, n, success = sl.execute(menv, raw_obs, chunk[:n_exec])
         step += n
     return rows, success
-
-
-def execute(menv, raw_obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, int, bool]:
-    """Step the raw env through `actions` (T, A), clipped to [-1, 1], stopping at the first success:
-    (the last observation, the steps taken, success)."""
-    for i, a in enumerate(actions):
-        raw_obs, _, _, _, info = menv._env.step(np.clip(a, -1, 1).astype(np.float32))
-        if info["success"]:
-            return raw_obs, i + 1, True
-    return raw_obs, len(actions), False
-
-
-def _spearman(a: np.ndarray, b: np.ndarray) -> float:
-    from scipy.stats import spearmanr
-
-    return float(spearmanr(a, b).statistic) if np.ptp(a) > 0 and np.ptp(b) > 0 else float("nan")
-
-
-def restore_is_exact(menv, seed: int, horizon: int) -> bool:
-    """Label twice from the same state: the two chunks must be identical (the snapshot restores everything the
-    expert and the physics read)."""
-    from lerobot_policy_advla.demo.metaworld_data import _expert_action, _reset
-
-    raw_obs = _reset(menv, seed)
-    for _ in range(7):
-        raw_obs, *_ = menv._env.step(_expert_action(menv, raw_obs))
-    first = expert_chunk(menv, raw_obs, horizon)
-    second = expert_chunk(menv, raw_obs, horizon)
-    return bool(np.array_equal(first, second))
 
 
 def render_markdown(s: dict) -> str:
@@ -184,18 +100,18 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from lerobot.sim.integrations.metaworld import TASK_DESCRIPTIONS
     from lerobot.policies.factory import make_pre_post_processors
-    from verifier import load_policy
+    from studylib import load_policy
 
     from lerobot_policy_advla.demo.metaworld_data import _make_recording_env
 
     info = common.machine_info("cpu")
-    ckpt = vs.checkpoint_dir(args.sweep, args.steps)
+    ckpt = sl.checkpoint_dir(args.sweep, args.steps)
     policy, pre = load_policy(ckpt, "cpu")
     _, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
     rows, episodes, t0 = [], [], time.perf_counter()
-    for task in vs.TASKS:
+    for task in sl.TASKS:
         menv = _make_recording_env(task)
-        if not restore_is_exact(menv, args.start_seed, policy.config.chunk_size):
+        if not sl.restore_is_exact(menv, args.start_seed, policy.config.chunk_size):
             raise RuntimeError(f"{task}: labelling twice from one state gave two chunks; the snapshot misses state")
         for seed in range(args.start_seed, args.start_seed + args.episodes):
             r, ok = rollout(policy, pre, post, menv, TASK_DESCRIPTIONS[task], seed, args)
@@ -208,13 +124,13 @@ def main(argv=None) -> int:
                "successes": sum(e["success"] for e in episodes), "seconds": time.perf_counter() - t0,
                "mse": {k: float(a[k].mean()) for k in ("chosen", "random", "mean", "oracle", "first")},
                "chosen_minus_random": {"mean": float((a["chosen"] - a["random"]).mean()),
-                                       "ci95_episodes": vs.cluster_ci(a["chosen"] - a["random"], a["episode"])},
+                                       "ci95_episodes": sl.cluster_ci(a["chosen"] - a["random"], a["episode"])},
                "mean_minus_chosen": {"mean": float((a["mean"] - a["chosen"]).mean()),
-                                     "ci95_episodes": vs.cluster_ci(a["mean"] - a["chosen"], a["episode"])},
+                                     "ci95_episodes": sl.cluster_ci(a["mean"] - a["chosen"], a["episode"])},
                "rank_corr_score_vs_minus_error": float(np.nanmean(a["rho"])),
                "spread": float(a["spread"].mean()),
                "command": " ".join(["python", *sys.argv]), "machine": common.finish_machine_info(info)}
-    out = args.results or common.RESULTS_DIR / f"onpolicy_verifier_{args.steps:06d}_{args.follow}"
+    out = args.results or sl.RESULTS_DIR / f"onpolicy_verifier_{args.steps:06d}_{args.follow}"
     common.write_outputs(out, summary, render_markdown(summary))
     print({k: summary[k] for k in ("successes", "chunks", "mse", "chosen_minus_random", "mean_minus_chosen",
                                    "rank_corr_score_vs_minus_error", "spread", "seconds")}, flush=True)

@@ -1,7 +1,7 @@
 """Does verification pay, and from which training budget on? A multi-task budget sweep, offline, on the CPU.
 
-    python benchmarks/verification_sweep.py all --out outputs/verification_sweep        # record, train, measure
-    python benchmarks/verification_sweep.py heldout --out outputs/verification_sweep   # one stage again
+    python experiments/verification_sweep.py all --out outputs/verification_sweep        # record, train, measure
+    python experiments/verification_sweep.py heldout --out outputs/verification_sweep   # one stage again
 
 One recipe (the demo's: `tiny` backbone, chunk 20, 10 executed steps, batch 8, lr 3e-4) trained once with
 `lerobot-train` on four MetaWorld v3 tasks in one policy, with their language instructions:
@@ -50,30 +50,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla)
 
 logger = logging.getLogger("verification_sweep")
-TASKS = ("faucet-open-v3", "faucet-close-v3", "coffee-button-v3", "handle-press-v3")
-EPISODES = 18  # recorded per task
-HELD_OUT = 2  # the last episodes of each task, never trained on
-REPO_ID = "local/metaworld_multitask"
-STEPS, SAVE_FREQ = 3000, 300
-DEFAULT_BUDGETS = (300, 600, 1200, 1800, 3000)
-
-
-def episode_split(n_tasks: int = len(TASKS), per_task: int = EPISODES, held_out: int = HELD_OUT):
-    """(train, held-out) episode indices: task i holds episodes i*per_task .. (i+1)*per_task - 1."""
-    train, held = [], []
-    for i in range(n_tasks):
-        eps = list(range(i * per_task, (i + 1) * per_task))
-        train += eps[: per_task - held_out]
-        held += eps[per_task - held_out :]
-    return train, held
-
-
-def checkpoint_dir(out: Path, step: int) -> Path:
-    return out / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
 
 
 # ---- record and train ----------------------------------------------------------------------------------------
@@ -88,21 +68,11 @@ def stage_record(out: Path) -> None:
         return
     t0 = time.perf_counter()
     # PNG images, as in the recorded results (the recorder's default is now video: lossy frames, other numbers)
-    summaries = record_metaworld_multitask(list(TASKS), root, n_episodes=EPISODES, repo_id=REPO_ID, use_videos=False)
+    summaries = record_metaworld_multitask(list(sl.TASKS), root, n_episodes=sl.EPISODES, repo_id=sl.REPO_ID, use_videos=False)
     print(f"record: {sum(s.frames for s in summaries)} frames in {time.perf_counter() - t0:.0f} s")
 
 
-def train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_FREQ) -> list[str]:
-    """The demo's recipe (`advla-demo`'s `train_command`) on the multi-task data, checkpoints every save_freq."""
-    from lerobot_policy_advla.demo.cli import DemoPlan, train_command as demo_train_command
-
-    train, _ = episode_split()
-    # one loader process: with one torch thread for the update (see stage_train) it overlaps the image decoding
-    return demo_train_command(DemoPlan(steps=steps, num_workers=1), out / "dataset", REPO_ID, out / "train",
-                              episodes=train, save_freq=save_freq)
-
-
-def smolvla_train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_FREQ) -> list[str]:
+def smolvla_train_command(out: Path, steps: int = sl.STEPS, save_freq: int = sl.SAVE_FREQ) -> list[str]:
     """LeRobot's SmolVLA on the same data, episodes, steps, batch, seed, lr schedule, chunk and image size.
 
     Its backbone is a random-init SmolVLM with the tiny backbone's sizes (`write_smolvlm_folder`, SmolLM2's 49k
@@ -114,7 +84,7 @@ def smolvla_train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_F
     from lerobot_policy_advla import ADVLAConfig
     from lerobot_policy_advla.demo.cli import lerobot_bin
 
-    train, _ = episode_split()
+    train, _ = sl.episode_split()
     tiny = ADVLAConfig()
     return [
         lerobot_bin("lerobot-train"), "--policy.type=smolvla", f"--policy.vlm_model_name={out / 'smolvlm_tiny'}",
@@ -123,7 +93,7 @@ def smolvla_train_command(out: Path, steps: int = STEPS, save_freq: int = SAVE_F
         "--policy.train_expert_only=false", "--policy.freeze_vision_encoder=false",
         "--policy.resize_imgs_with_padding=[128,128]", "--policy.optimizer_lr=0.0003",
         "--policy.scheduler_warmup_steps=100", f"--policy.scheduler_decay_steps={steps}",
-        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}",
+        f"--dataset.repo_id={sl.REPO_ID}", f"--dataset.root={out / 'dataset'}", f"--dataset.episodes={json.dumps(train)}",
         f"--steps={steps}", "--batch_size=8", "--num_workers=1", f"--save_freq={save_freq}", "--log_freq=300",
         "--seed=1000", "--trackio.enable=false", f"--output_dir={out / 'smolvla_train'}",
     ]
@@ -142,45 +112,17 @@ def stage_smolvla_train(out: Path, steps: int, save_freq: int) -> None:
     if not (out / "smolvlm_tiny" / "config.json").exists():
         common.write_smolvlm_folder(out / "smolvlm_tiny", "tiny", common.smolvlm_tokenizer(),
                                     ADVLAConfig(tiny_image_size=128))
-    _run_lerobot_train(smolvla_train_command(out, steps, save_freq), out, "smolvla_train")
+    sl.run_lerobot_train(smolvla_train_command(out, steps, save_freq), out, "smolvla_train")
 
 
 def stage_train(out: Path, steps: int, save_freq: int) -> None:
-    if checkpoint_dir(out, steps).exists():
-        print(f"train: {checkpoint_dir(out, steps)} exists, kept")
+    if sl.checkpoint_dir(out, steps).exists():
+        print(f"train: {sl.checkpoint_dir(out, steps)} exists, kept")
         return
-    _run_lerobot_train(train_command(out, steps, save_freq), out, "train")
-
-
-def _run_lerobot_train(cmd: list[str], out: Path, name: str) -> None:
-    """Run a lerobot-train command with one torch thread; <out>/<name>_command.txt and <out>/<name>.log."""
-    import subprocess
-
-    (out / f"{name}_command.txt").write_text(" ".join(cmd) + "\n")
-    t0 = time.perf_counter()
-    with open(out / f"{name}.log", "wb") as log:
-        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True,
-                       env={**os.environ, "TOKENIZERS_PARALLELISM": "false", "OMP_NUM_THREADS": "1"})
-    print(f"{name}: {time.perf_counter() - t0:.0f} s")
+    sl.run_lerobot_train(sl.train_command(out, steps, save_freq), out, "train")
 
 
 # ---- held-out frames: the same drafts under every scoring rule ---------------------------------------------
-
-
-def load_heldout_batches(out: Path, chunk_size: int, max_frames: int, batch_size: int) -> list[dict]:
-    """Raw batches of frames spread evenly over the held-out episodes, with their episode index."""
-    from verifier import load_frames
-
-    _, held = episode_split()
-    batches = load_frames(REPO_ID, out / "dataset", held, chunk_size, max_frames, batch_size)
-    return batches
-
-
-def heldout_prefixes(policy, pre, batches: list[dict]):
-    """Per raw held-out batch: (raw, the preprocessed batch, the policy's cached VLM prefix of it)."""
-    for raw in batches:
-        batch = pre(dict(raw))
-        yield raw, batch, policy.model.prefill(policy._images(batch), *policy._prompt(batch))
 
 
 def token_number_index(tokenizer, texts: list[str], T: int) -> np.ndarray:
@@ -198,19 +140,19 @@ def token_number_index(tokenizer, texts: list[str], T: int) -> np.ndarray:
 @torch.no_grad()
 def measure_checkpoint(checkpoint: Path, out: Path, args) -> dict[str, np.ndarray]:
     """Per frame: M drafts, their errors, per-token log-probs (full vocabulary and grammar-only), the AR decode."""
-    from verifier import chunk_error, hold, load_policy
+    from studylib import chunk_error, hold, load_policy
 
     policy, pre = load_policy(checkpoint, "cpu")
     model = policy.model
     cfg = policy.config
-    batches = load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
+    batches = sl.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)
     gen = torch.Generator().manual_seed(args.seed)
     M, H = args.num_drafts, cfg.chunk_size
     rec: dict[str, list] = {k: [] for k in ("drafts", "target", "is_pad", "errors", "lp_full", "lp_grammar", "tok_mask",
                                             "tok_number", "ar_actions", "ar_valid", "ar_error", "ar_lp_full",
                                             "task", "episode", "text_len")}
     tasks = sorted({t for b in batches for t in b["task"]})
-    for raw, batch, prefix in heldout_prefixes(policy, pre, batches):
+    for raw, batch, prefix in sl.heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B, _, A = target.shape
         drafts = model.draft(prefix, M, noise=torch.randn(B, M, H, A, generator=gen))  # (B, M, H, A)
@@ -258,124 +200,46 @@ def _pad_T(x: np.ndarray, T: int, fill: float = 0.0) -> np.ndarray:
     return np.concatenate([x, np.full((*x.shape[:-1], T - x.shape[-1]), fill, dtype=x.dtype)], axis=-1)
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Mean over frames of the rank correlation of x (N, M) with y (N, M); frames where either is constant skip."""
-    from scipy.stats import spearmanr
-
-    vals = [spearmanr(a, b).statistic for a, b in zip(x, y, strict=True)
-            if np.ptp(a[np.isfinite(a)]) > 0 and np.ptp(b) > 0 and np.isfinite(a).all()]
-    return float(np.mean(vals)) if vals else float("nan")
-
-
-def _masked_sum(lp: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    return (lp * mask).sum(-1)
-
-
-def consensus(drafts: np.ndarray) -> np.ndarray:
-    """The policy's `verifier.consensus_scores` on numpy drafts (N, M, H, A) -> (N, M), float64."""
-    from lerobot_policy_advla.verifier import consensus_scores
-
-    return consensus_scores(torch.from_numpy(drafts).double()).numpy()
-
-
-def spread(drafts: np.ndarray) -> np.ndarray:
-    """The policy's `verifier.draft_spread` (what `draft_agreement` is compared with): (N, M, H, A) -> (N,)."""
-    from lerobot_policy_advla.verifier import draft_spread
-
-    return draft_spread(torch.from_numpy(drafts).double()).numpy()
-
-
-def _one_hot_choice(score: np.ndarray, drafts: np.ndarray) -> np.ndarray:
-    """The policy's own `select_drafts(..., "verified_consensus")` as a score: 1 for the chosen draft, else 0."""
-    from lerobot_policy_advla.verifier import select_drafts
-
-    idx = select_drafts(torch.from_numpy(score), "verified_consensus", drafts=torch.from_numpy(drafts)).index.numpy()
-    out = np.zeros_like(score)
-    out[np.arange(score.shape[0]), idx] = 1.0
-    return out
-
-
-def _zscore(x: np.ndarray) -> np.ndarray:
-    sd = x.std(1, keepdims=True)
-    return (x - x.mean(1, keepdims=True)) / np.where(sd > 0, sd, 1.0)
-
-
-def rule_scores(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Every candidate score of the same M drafts, (N, M), higher = chosen. VLM-free rules are marked."""
-    mask = a["tok_mask"]
-    count = mask.sum(-1).clip(min=1)
-    numbers = (a["tok_number"].max(-1) + 2).clip(min=1)  # numbers + the end marker
-    s = {
-        "mean (paper)": _masked_sum(a["lp_full"], mask) / count,
-        "sum": _masked_sum(a["lp_full"], mask),
-        "grammar_mean": _masked_sum(a["lp_grammar"], mask) / count,
-        "grammar_sum": _masked_sum(a["lp_grammar"], mask),
-        "per_number_mean": _masked_sum(a["lp_full"], mask) / numbers,
-    }
-    cons = consensus(a["drafts"])
-    s["consensus (no VLM)"] = cons
-    s["verified_consensus (mean)"] = _one_hot_choice(s["mean (paper)"], a["drafts"])
-    s["verified_consensus (sum)"] = _one_hot_choice(s["sum"], a["drafts"])
-    s["z(mean) + z(consensus)"] = _zscore(s["mean (paper)"]) + _zscore(cons)
-    s["z(sum) + z(consensus)"] = _zscore(s["sum"]) + _zscore(cons)
-    valid = a["ar_valid"][:, None]
-    ar_dist = -((a["drafts"] - a["ar_actions"][:, None]) ** 2).mean((2, 3))
-    s["nearest AR decode (reference)"] = np.where(valid, ar_dist, cons)
-    return s
-
-
-def cluster_ci(values: np.ndarray, clusters: np.ndarray, n_boot: int = 2000, seed: int = 0) -> list[float]:
-    """95% bootstrap interval of the mean, resampling whole clusters (episodes: their frames are correlated)."""
-    rng = np.random.default_rng(seed)
-    ids = np.unique(clusters)
-    groups = [values[clusters == c] for c in ids]
-    means = []
-    for _ in range(n_boot):
-        pick = rng.integers(0, len(ids), len(ids))
-        means.append(np.concatenate([groups[i] for i in pick]).mean())
-    return [float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))]
-
-
 def summarize_heldout(a: dict[str, np.ndarray]) -> dict:
     errors = a["errors"]  # (N, M)
     N, M = errors.shape
     expected_random = errors.mean(1)
     oracle = errors.min(1)
     rows = {}
-    scores = rule_scores(a)
+    scores = sl.rule_scores(a)
     chosen_errors = {name: errors[np.arange(N), np.argmax(score, axis=1)] for name, score in scores.items()}
     # aggregates (not one of the drafts): the policy's selection="draft_mean" / "verified_mean"
     order = np.argsort(-scores["mean (paper)"], axis=1, kind="stable")
     half = np.take_along_axis(a["drafts"], order[:, : (M + 1) // 2, None, None], axis=1)
-    chosen_errors["draft_mean (no VLM; not a draft)"] = chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"])
-    chosen_errors["verified_mean (not a draft)"] = chunk_mse(half.mean(1), a["target"], a["is_pad"])
+    chosen_errors["draft_mean (no VLM; not a draft)"] = sl.chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"])
+    chosen_errors["verified_mean (not a draft)"] = sl.chunk_mse(half.mean(1), a["target"], a["is_pad"])
     for name, chosen in chosen_errors.items():
         score = scores.get(name, np.zeros_like(errors))
         d = chosen - expected_random
         lo, hi = common.bootstrap_ci(d)
         rows[name] = {
             "mse": float(chosen.mean()),
-            "minus_random": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": cluster_ci(d, a["episode"]),
+            "minus_random": float(d.mean()), "ci95_frames": [lo, hi], "ci95_episodes": sl.cluster_ci(d, a["episode"]),
             "beats_random_rate": float((d < 0).mean()),
             "share_of_oracle_gap": float(-d.mean() / max((expected_random - oracle).mean(), 1e-12)),
             # > 0: a higher score goes with a lower error (n/a for rules that only name the chosen draft)
-            "rank_corr_with_error": float("nan") if np.isin(score, (0.0, 1.0)).all() else -_spearman(score, errors),
+            "rank_corr_with_error": float("nan") if np.isin(score, (0.0, 1.0)).all() else -sl.spearman_rows(score, errors),
         }
     mean_score = scores["mean (paper)"]
     flat = a["drafts"].reshape(N, M, -1)
     magnitude = np.abs(flat).mean(-1)
     smooth = (np.diff(a["drafts"], n=2, axis=2) ** 2).mean((2, 3))
-    drivers = {f: {"score_mean": _spearman(mean_score, v), "error": _spearman(v, errors)}
+    drivers = {f: {"score_mean": sl.spearman_rows(mean_score, v), "error": sl.spearman_rows(v, errors)}
                for f, v in (("magnitude", magnitude), ("text_length", a["text_len"].astype(float)),
                             ("roughness", smooth))}
     texts_distinct = distinct_texts(a["drafts"])
-    half_spread = spread(a["drafts"]) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
+    half_spread = sl.spread(a["drafts"]) / 2  # mean pairwise squared distance / 2 ~ per-draft variance
     ar_valid = a["ar_valid"].astype(bool)
     return {
         "frames": N, "episodes": int(np.unique(a["episode"]).size), "num_drafts": M,
         "mse": {"expected_random (= diffusion, one draft)": float(expected_random.mean()),
                 "oracle": float(oracle.mean()),
-                "mean_of_drafts": float(chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]).mean()),
+                "mean_of_drafts": float(sl.chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]).mean()),
                 "ar_decode (valid frames)": float(a["ar_error"][ar_valid].mean()) if ar_valid.any() else None,
                 "ar_decode median": float(np.median(a["ar_error"][ar_valid])) if ar_valid.any() else None,
                 "ar_valid_rate": float(ar_valid.mean())},
@@ -394,7 +258,7 @@ def adaptive_rows(a: dict[str, np.ndarray], score: np.ndarray, m0: int = 2) -> l
     verify all M by `score` (N, M). Per tau: share stopped, drafts per chunk, MSE against fixed M with a paired CI."""
     errors = a["errors"]
     N, M = errors.shape
-    first = spread(a["drafts"][:, :m0])
+    first = sl.spread(a["drafts"][:, :m0])
     fixed = errors[np.arange(N), np.argmax(score, axis=1)]
     rows = []
     for q in (0.5, 0.67, 0.8, 0.9):
@@ -405,7 +269,7 @@ def adaptive_rows(a: dict[str, np.ndarray], score: np.ndarray, m0: int = 2) -> l
         rows.append({"quantile": q, "tau": tau, "stopped": float(stop.mean()),
                      "drafts_per_chunk": float(m0 * stop.mean() + M * (1 - stop.mean())),
                      "mse": float(err.mean()), "mse_fixed_M": float(fixed.mean()), "minus_fixed": float(d.mean()),
-                     "ci95_episodes": cluster_ci(d, a["episode"])})
+                     "ci95_episodes": sl.cluster_ci(d, a["episode"])})
     return rows
 
 
@@ -416,12 +280,6 @@ def distinct_texts(drafts: np.ndarray, scale: float = 10.0) -> list[int]:
     N, M, H, A = drafts.shape
     texts = make_codec("textual_fast", H, A, scale=scale).encode(torch.from_numpy(drafts.reshape(N * M, H, A)).float())
     return [len(set(texts[i * M : (i + 1) * M])) for i in range(N)]
-
-
-def chunk_mse(chunks: np.ndarray, target: np.ndarray, is_pad: np.ndarray) -> np.ndarray:
-    """MSE of chunks (N, H, A) to the target (N, H, A) over valid steps (is_pad (N, H) True = padded): (N,)."""
-    valid = (~is_pad.astype(bool))[:, :, None]
-    return (((chunks - target) ** 2) * valid).sum((1, 2)) / (valid.sum((1, 2)) * target.shape[-1]).clip(min=1)
 
 
 def dimension_shares(a: dict[str, np.ndarray]) -> list[float]:
@@ -454,7 +312,7 @@ def stage_heldout(out: Path, args) -> dict:
         path = out / "heldout" / f"{step:06d}.npz"
         if not path.exists():
             t0 = time.perf_counter()
-            arrays = measure_checkpoint(checkpoint_dir(out, step), out, args)
+            arrays = measure_checkpoint(sl.checkpoint_dir(out, step), out, args)
             np.savez_compressed(path, **arrays)
             print(f"heldout {step}: {arrays['errors'].shape[0]} frames in {time.perf_counter() - t0:.0f} s", flush=True)
         arrays = dict(np.load(path))
@@ -489,43 +347,6 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def evaluate_variants(checkpoint: Path, variants: dict[str, dict], args) -> dict:
-    """MetaWorld success of each variant on the same (task, seed) episodes (LeRobot's `eval_policy`)."""
-    import sim_success
-
-    per_task: dict[str, dict] = {}
-    for task in TASKS:
-        env_cfg, vec_env = sim_success.make_vec_env(task, 1, "fast")
-        policy, *procs = sim_success.load_policy(checkpoint, env_cfg, "cpu")
-        saved = {k: getattr(policy.config, k) for o in variants.values() for k in o}
-        per_task[task] = {}
-        for name, overrides in variants.items():
-            for k, v in overrides.items():
-                setattr(policy.config, k, v)
-            mode = getattr(policy.config, "inference_mode", name)  # another policy type (SmolVLA): its own name
-            per_task[task][name] = sim_success.evaluate(policy, procs, vec_env, mode, args.sim_episodes,
-                                                        args.sim_start_seed, args.sim_max_steps)
-            for k, v in saved.items():
-                setattr(policy.config, k, v)
-        vec_env.close()
-    modes, flat = {}, {}
-    for name in variants:
-        succ = [s for t in TASKS for s in per_task[t][name]["successes"]]
-        flat[name] = succ
-        modes[name] = sim_success.mode_row(succ, sum(per_task[t][name]["wall_s"] for t in TASKS),
-                                           overrides=variants[name])
-        if "ar_chunks" in per_task[TASKS[0]][name]:  # ar: chunks whose invalid text ran a flow draft instead
-            chunks = [c for t in TASKS for c in per_task[t][name]["ar_chunks"]]
-            falls = [f for t in TASKS for f in per_task[t][name]["ar_fallbacks"]]
-            pure = [s for s, f in zip(succ, falls, strict=True) if f == 0]
-            modes[name].update(ar_chunks=sum(chunks), ar_fallback_chunks=sum(falls),
-                               ar_fallback_rate=sum(falls) / max(sum(chunks), 1),
-                               pure_episodes=len(pure), pure_successes=int(sum(pure)))
-    diffs = {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
-             for a in variants for b in variants if a != b and b in ("diffusion", "adv") and a != "diffusion"}
-    return {"checkpoint": str(checkpoint), "modes": modes, "paired_differences": diffs, "per_task": per_task}
-
-
 def stage_sim(out: Path, args, *, smolvla: bool = False) -> dict:
     """Success of every variant per budget on the same (task, seed) episodes; one JSON per budget.
 
@@ -541,8 +362,8 @@ def stage_sim(out: Path, args, *, smolvla: bool = False) -> dict:
         todo = {k: v for k, v in variants.items() if done is None or k not in done["modes"]}
         if todo:
             t0 = time.perf_counter()
-            ckpt = smolvla_checkpoint_dir(out, step) if smolvla else checkpoint_dir(out, step)
-            res = evaluate_variants(ckpt, todo, args)
+            ckpt = smolvla_checkpoint_dir(out, step) if smolvla else sl.checkpoint_dir(out, step)
+            res = sl.evaluate_variants(ckpt, todo, args)
             if smolvla:
                 res["smolvla_checkpoint"] = res.pop("checkpoint")
             if done is not None:  # add new variants to an earlier run's (same episodes)
@@ -558,8 +379,8 @@ def _merge_sim(done: dict, new: dict) -> dict:
     """An earlier run's JSON with new variants added (same episodes); paired differences over all of them."""
     merged = {**done, **{k: v for k, v in new.items() if k not in ("modes", "per_task", "paired_differences")}}
     merged["modes"] = {**done["modes"], **new["modes"]}
-    merged["per_task"] = {t: {**done["per_task"][t], **new["per_task"][t]} for t in TASKS}
-    merged["paired_differences"] = _all_paired(merged)
+    merged["per_task"] = {t: {**done["per_task"][t], **new["per_task"][t]} for t in sl.TASKS}
+    merged["paired_differences"] = sl.all_paired(merged)
     return merged
 
 
@@ -569,7 +390,7 @@ def pool_sim(base: dict, extra: dict) -> dict:
     Refuses overlapping seeds (an episode counted twice)."""
     names = [n for n in base["modes"] if n in extra["modes"]]
     per_task = {}
-    for t in TASKS:
+    for t in sl.TASKS:
         per_task[t] = {}
         for n in names:
             a, b = base["per_task"][t][n], extra["per_task"][t][n]
@@ -578,49 +399,21 @@ def pool_sim(base: dict, extra: dict) -> dict:
                                  "run the extra seeds with a --sim-start-seed past the first run's")
             per_task[t][n] = {"successes": a["successes"] + b["successes"], "seeds": a["seeds"] + b["seeds"],
                               "wall_s": a["wall_s"] + b["wall_s"]}
-    import sim_success
 
-    modes = {n: sim_success.mode_row([x for t in TASKS for x in per_task[t][n]["successes"]],
-                                     sum(per_task[t][n]["wall_s"] for t in TASKS)) for n in names}
+    modes = {n: sl.mode_row([x for t in sl.TASKS for x in per_task[t][n]["successes"]],
+                                     sum(per_task[t][n]["wall_s"] for t in sl.TASKS)) for n in names}
     res = {"modes": modes, "per_task": per_task,
-           "seeds": sorted({x for t in TASKS for n in names for x in per_task[t][n]["seeds"]})}
-    res["paired_differences"] = _all_paired(res)
+           "seeds": sorted({x for t in sl.TASKS for n in names for x in per_task[t][n]["seeds"]})}
+    res["paired_differences"] = sl.all_paired(res)
     return res
-
-
-def _all_paired(res: dict) -> dict:
-    import sim_success
-
-    names = list(res["modes"])
-    flat = {n: [s for t in TASKS for s in res["per_task"][t][n]["successes"]] for n in names}
-    return {f"{a} - {b}": sim_success.paired_difference(flat[a], flat[b])
-            for a in names for b in names if a != b and b in ("diffusion", "adv") and a != "diffusion"}
 
 
 # ---- SmolVLA on the same data: held-out chunk error in raw action units ------------------------------------
 
 
-def load_smolvla(path: Path):
-    """(SmolVLA policy in eval mode, its preprocessor on the CPU, its postprocessor) from a pretrained_model folder."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
-    cfg = PreTrainedConfig.from_pretrained(path)
-    policy = get_policy_class(cfg.type).from_pretrained(path).eval()
-    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
-                                         preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    return policy, pre, post
-
-
-def raw_chunk_mse(chunk: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
-    """Per-frame MSE over the valid steps, raw units: chunk, target (B, H, A), is_pad (B, H) -> (B,)."""
-    valid = (~is_pad)[..., None].float()
-    return (((chunk.float() - target) ** 2) * valid).sum((1, 2)) / (valid.sum((1, 2)) * target.shape[-1])
-
-
 def stage_smolvla_heldout(out: Path, args) -> dict:
     """`smolvla_heldout_budget` at every budget that has both checkpoints: {"budgets": {step: result}}."""
-    steps = [s for s in args.budgets if checkpoint_dir(out, s).exists() and smolvla_checkpoint_dir(out, s).exists()]
+    steps = [s for s in args.budgets if sl.checkpoint_dir(out, s).exists() and smolvla_checkpoint_dir(out, s).exists()]
     if not steps:
         raise SystemExit(f"no budget of {args.budgets} has both an ADVLA and a SmolVLA checkpoint under {out}; "
                          "run the `train` and `smolvla` stages first.")
@@ -637,24 +430,24 @@ def smolvla_heldout_budget(out: Path, args, step: int) -> dict:
     """Held-out chunk MSE in raw action units (each policy's own postprocessor) of SmolVLA and of ADVLA's
     modes/selections at the same steps, on the same frames; raw target chunks from the dataset."""
     from lerobot.policies.factory import make_pre_post_processors
-    from verifier import load_policy
+    from studylib import load_policy
 
-    advla, advla_pre = load_policy(checkpoint_dir(out, step), "cpu")
-    _, advla_post = make_pre_post_processors(advla.config, pretrained_path=str(checkpoint_dir(out, step)))
-    smolvla, s_pre, s_post = load_smolvla(smolvla_checkpoint_dir(out, step))
-    batches = load_heldout_batches(out, advla.config.chunk_size, args.max_frames, args.batch_size)
+    advla, advla_pre = load_policy(sl.checkpoint_dir(out, step), "cpu")
+    _, advla_post = make_pre_post_processors(advla.config, pretrained_path=str(sl.checkpoint_dir(out, step)))
+    smolvla, s_pre, s_post = sl.load_smolvla(smolvla_checkpoint_dir(out, step))
+    batches = sl.load_heldout_batches(out, advla.config.chunk_size, args.max_frames, args.batch_size)
     errs: dict[str, list] = {}
     gen = torch.Generator().manual_seed(args.seed)
     for raw in batches:
         target, is_pad = raw["action"], raw["action_is_pad"]  # raw units (B, H, A)
 
         def mse(chunk):
-            return raw_chunk_mse(chunk, target, is_pad)
+            return sl.raw_chunk_mse(chunk, target, is_pad)
 
         b = s_pre(dict(raw))
         errs.setdefault("smolvla", []).append(mse(s_post(smolvla.predict_action_chunk(b))))
         b = advla_pre(dict(raw))
-        images, (ids, mask) = advla._images(b), advla._prompt(b)
+        images, ids, mask = advla.prepare_inputs(b)
         noise = torch.randn(target.shape[0], args.num_drafts, *target.shape[1:], generator=gen)
         for name, mode, selection in (("advla adv (paper argmin)", "adv", "argmin"), ("advla diffusion", "diffusion",
                                       "argmin"), ("advla draft_mean", "adv", "draft_mean"),
@@ -669,7 +462,7 @@ def smolvla_heldout_budget(out: Path, args, step: int) -> dict:
     base = rows["smolvla"]
     return {"steps": step, "frames": int(base.size), "units": "raw action units",
             "mse": {k: float(v.mean()) for k, v in rows.items()},
-            "minus_smolvla": {k: {"mean": float((v - base).mean()), "ci95_episodes": cluster_ci(v - base, episodes)}
+            "minus_smolvla": {k: {"mean": float((v - base).mean()), "ci95_episodes": sl.cluster_ci(v - base, episodes)}
                               for k, v in rows.items() if k != "smolvla"}}
 
 
@@ -683,55 +476,20 @@ def stage_latency(out: Path, args) -> dict:
     Every frame runs every variant once per round, in a rotated order (interleaved), on the final checkpoint;
     adaptive M stops on some frames and not on others, so the mean over frames is the number that matters.
     """
-    from verifier import load_policy
+    from studylib import load_policy
 
     step = args.latency_budget
-    policy, pre = load_policy(checkpoint_dir(out, step), "cpu")
-    batches = load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
+    policy, pre = load_policy(sl.checkpoint_dir(out, step), "cpu")
+    batches = sl.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
     variants = {"diffusion": {"inference_mode": "diffusion", "adaptive_drafts": 0},
                 f"adv M={args.num_drafts}": {"inference_mode": "adv", "adaptive_drafts": 0},
                 f"adv adaptive (2 first, tau={args.agreement:g})": {"inference_mode": "adv", "adaptive_drafts": 2,
                                                                     "draft_agreement": args.agreement}}
-    rows = time_variants(policy, pre, batches, variants, args.latency_rounds, args.num_drafts)
+    rows = sl.time_variants(policy, pre, batches, variants, args.latency_rounds, args.num_drafts)
     base = rows["diffusion"]["mean_ms"]
     for r in rows.values():
         r["mean_vs_diffusion"] = r["mean_ms"] / base
     return {"checkpoint_step": step, "frames": len(batches), "rounds": args.latency_rounds, "variants": rows}
-
-
-@torch.no_grad()
-def time_variants(policy, pre, batches: list[dict], variants: dict[str, dict], rounds: int, num_drafts: int,
-                  sample_kwargs: dict[str, dict] | None = None) -> dict:
-    """Per-chunk latency of each variant (policy config overrides) on the same frames (batch 1): every frame runs
-    every variant once per round, in a rotated order (interleaved), with the same generator seed per frame.
-    sample_kwargs: per variant name, extra keyword arguments of `sample_actions` (e.g. a `coherence_tail`).
-    A variant's `num_drafts` override is its M (else `num_drafts`)."""
-    model = policy.model
-    defaults = {k: getattr(model.config, k) for o in variants.values() for k in o}  # unset keys keep these
-    times: dict[str, list[float]] = {k: [] for k in variants}
-    drafts: dict[str, list[int]] = {k: [] for k in variants}
-    names = list(variants)
-    for r in range(rounds):
-        for i, raw in enumerate(batches):
-            batch = pre(dict(raw))
-            images, (ids, mask) = policy._images(batch), policy._prompt(batch)
-            for j in range(len(names)):
-                name = names[(i + j + r) % len(names)]
-                for k, v in {**defaults, **variants[name]}.items():
-                    setattr(model.config, k, v)
-                gen = torch.Generator().manual_seed(1000 * r + i)
-                t0 = time.perf_counter()
-                res = model.sample_actions(images, ids, mask, generator=gen,
-                                           num_drafts=variants[name].get("num_drafts", num_drafts),
-                                           **(sample_kwargs or {}).get(name, {}))
-                times[name].append(1000 * (time.perf_counter() - t0))
-                drafts[name].append(int(res.num_drafted[0]) if res.num_drafted is not None else 1)
-    rows = {k: {"mean_ms": float(np.mean(v)), "median_ms": float(np.median(v)), "p90_ms": float(np.quantile(v, 0.9)),
-                "calls": len(v), "drafts_per_chunk": float(np.mean(drafts[k])), "overrides": variants[k]}
-            for k, v in times.items()}
-    for k, v in defaults.items():
-        setattr(model.config, k, v)
-    return rows
 
 
 # ---- report --------------------------------------------------------------------------------------------------
@@ -747,7 +505,7 @@ def render_markdown(result: dict) -> str:
         "",
         f"Recipe: `{result['train_command']}`",
         "",
-        f"Tasks: {', '.join(TASKS)}; {EPISODES} expert episodes each, the last {HELD_OUT} of each held out.",
+        f"Tasks: {', '.join(sl.TASKS)}; {sl.EPISODES} expert episodes each, the last {sl.HELD_OUT} of each held out.",
         "",
         "## Held-out frames: the same M drafts under every rule",
         "",
@@ -828,7 +586,7 @@ def _paired_table(sims: dict) -> str:
                                   for step, s in sims.items() for k, d in s["paired_differences"].items()])
 
 
-README_BEGIN, README_END = "<!-- VERIFICATION-SWEEP:BEGIN (benchmarks/verification_sweep.py report) -->", \
+README_BEGIN, README_END = "<!-- VERIFICATION-SWEEP:BEGIN (experiments/verification_sweep.py report) -->", \
     "<!-- VERIFICATION-SWEEP:END -->"
 SUMMARY_RULES = ("mean (paper)", "sum", "consensus (no VLM)", "verified_consensus (mean)",
                  "draft_mean (no VLM; not a draft)")
@@ -886,18 +644,6 @@ def readme_summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _train_seconds(log: Path) -> float:
-    """Wall time of a lerobot-train run from its log's first and last timestamps (INFO YYYY-MM-DD HH:MM:SS)."""
-    import datetime as dt
-    import re
-
-    stamps = re.findall(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)", log.read_text(errors="replace")) if log.exists() else []
-    if len(stamps) < 2:
-        return float("nan")
-    t = [dt.datetime.strptime(x, "%Y-%m-%d %H:%M:%S") for x in (stamps[0], stamps[-1])]
-    return (t[1] - t[0]).total_seconds()
-
-
 def smolvla_lines(sv: dict) -> list[str]:
     """The SmolVLA comparison: one sentence on what is matched, a table of held-out chunk MSE per budget."""
     budgets = sorted(sv["budgets"].items(), key=lambda kv: int(kv[0]))
@@ -910,7 +656,7 @@ def smolvla_lines(sv: dict) -> list[str]:
         f"Against LeRobot's SmolVLA trained on the same episodes, steps, batch, seed, lr schedule, chunk and image size "
         f"(random-init SmolVLM with the tiny sizes, VLM trained as ADVLA's; not matched: SmolVLA's tokenizer is "
         f"SmolLM2's 49k one, ADVLA's the 260-token byte one, and each keeps its own normalization; SmolVLA "
-        f"integrates 10 Euler steps, ADVLA its configured `num_steps`), trained {sv.get('steps', STEPS)} steps in "
+        f"integrates 10 Euler steps, ADVLA its configured `num_steps`), trained {sv.get('steps', sl.STEPS)} steps in "
         f"{sv.get('train_s', float('nan')):.0f} s vs ADVLA's {sv.get('advla_train_s', float('nan')):.0f} s (separate runs "
         f"on a shared box, so not a speed comparison: `benchmarks/train_throughput.py` interleaves the two). Held-out "
         f"chunk MSE in raw action units on the same {frames} frames, each checkpoint against SmolVLA's at the same "
@@ -919,9 +665,7 @@ def smolvla_lines(sv: dict) -> list[str]:
 
 
 def update_readme(readme: Path, summary: str) -> None:
-    from report import replace_between
-
-    replace_between(readme, README_BEGIN, README_END, summary)
+    sl.write_block(readme, README_BEGIN, README_END, summary)
 
 
 def _fmt(x) -> str:
@@ -973,9 +717,9 @@ def parse_args(argv=None):
     p.add_argument("stage", choices=["record", "train", "heldout", "sim", "latency", "smolvla", "smolvla_sim",
                                       "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
-    p.add_argument("--steps", type=int, default=STEPS)
-    p.add_argument("--save-freq", type=int, default=SAVE_FREQ)
-    p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(DEFAULT_BUDGETS))
+    p.add_argument("--steps", type=int, default=sl.STEPS)
+    p.add_argument("--save-freq", type=int, default=sl.SAVE_FREQ)
+    p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(sl.DEFAULT_BUDGETS))
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--max-frames", type=int, default=256)
     p.add_argument("--max-tokens", type=int, default=512, help="per-token arrays are padded to this length")
@@ -989,13 +733,13 @@ def parse_args(argv=None):
     p.add_argument("--sim-max-steps", type=int, default=150)
     p.add_argument("--sim-pool", type=Path, default=None,
                    help="report: another sweep folder whose sim/ holds the same budgets on later seeds (pooled)")
-    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=Path(__file__).resolve().parent.parent / "README.md",
-                   help="README whose VERIFICATION-SWEEP block `report` rewrites ('' to skip)")
-    p.add_argument("--latency-budget", type=int, default=STEPS)
+    p.add_argument("--readme", type=lambda v: Path(v) if v else None, default=sl.FINDINGS,
+                   help="the file (docs/findings.md) whose VERIFICATION-SWEEP block `report` rewrites ('' to skip)")
+    p.add_argument("--latency-budget", type=int, default=sl.STEPS)
     p.add_argument("--latency-frames", type=int, default=64)
     p.add_argument("--latency-rounds", type=int, default=3)
     p.add_argument("--agreement", type=float, default=1e-3, help="draft_agreement of the adaptive-M variants")
-    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verification_sweep")
+    p.add_argument("--results", type=Path, default=sl.RESULTS_DIR / "verification_sweep")
     return p.parse_args(argv)
 
 
@@ -1024,7 +768,7 @@ def main(argv=None) -> int:
         info = common.machine_info("cpu")
         result = {"benchmark": "verification_sweep", "command": " ".join(["python", *sys.argv]), "machine": info,
                   "train_command": (out / "train_command.txt").read_text().strip()
-                  if (out / "train_command.txt").exists() else " ".join(train_command(out)),
+                  if (out / "train_command.txt").exists() else " ".join(sl.train_command(out)),
                   "heldout": stage_heldout(out, args)}
         if args.stage == "all":
             stage_sim(out, args)
@@ -1040,9 +784,9 @@ def main(argv=None) -> int:
             if (out / "smolvla_heldout.json").exists():
                 result["smolvla"] = json.loads((out / "smolvla_heldout.json").read_text())
                 result["smolvla"]["train_command"] = (out / "smolvla_train_command.txt").read_text().strip()
-                result["smolvla"]["train_s"] = _train_seconds(out / "smolvla_train.log")
+                result["smolvla"]["train_s"] = sl.train_seconds(out / "smolvla_train.log")
                 result["smolvla"]["steps"] = args.steps
-                result["smolvla"]["advla_train_s"] = _train_seconds(out / "train.log")
+                result["smolvla"]["advla_train_s"] = sl.train_seconds(out / "train.log")
         common.finish_machine_info(info)
         result = json.loads(json.dumps(result, default=str))
         common.write_outputs(args.results, result, render_markdown(result))

@@ -1,6 +1,6 @@
 """Issue 13: the paper's verification extensions, measured against plain `adv` on the same weights and seeds.
 
-Works on the verification sweep's outputs (benchmarks/verification_sweep.py: its multi-task MetaWorld dataset,
+Works on the verification sweep's outputs (experiments/verification_sweep.py: its multi-task MetaWorld dataset,
 its `lerobot-train` checkpoints at several budgets, its held-out frames and the drafts stored for them):
 
     head      add a learned verification head (`verify_head=value`) to each budget's checkpoint and train it
@@ -11,7 +11,7 @@ its `lerobot-train` checkpoints at several budgets, its held-out frames and the 
               from those drafts; chosen - random with episode-cluster CIs, rank correlation with the error
     sim       MetaWorld success of the variants on the same (task, seed) episodes (the sweep's protocol)
     latency   per-chunk latency of every variant, interleaved, batch 1
-    report    benchmarks/results/verify_extensions.{json,md,png}
+    report    experiments/results/verify_extensions.{json,md,png}
 
 Why not `lerobot-train --policy.path=<ckpt> --policy.verify_head=value --policy.verify_head_only=true`: that
 is the product's path and it works (tests/test_verify_extensions.py runs it), but on *this* dataset LeRobot
@@ -20,7 +20,7 @@ gripper quantiles collapse (q01 == q99: a dimension constant per episode), so th
 ~1e8 (ADVLA refuses such a batch with an error that says so). Here the head is trained with the checkpoint's
 own processors through the same `policy.forward` that lerobot-train calls.
 
-    python benchmarks/verify_extensions.py all        # head + heldout + sim + latency + report
+    python experiments/verify_extensions.py all        # head + heldout + sim + latency + report
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ import argparse
 import json
 import logging
 import math
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -38,8 +37,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import verification_sweep as vs  # noqa: E402
 
 HEAD_BUDGETS = (600, 1200, 3000)
 
@@ -51,90 +50,9 @@ def head_dir(out: Path, step: int) -> Path:
 # ---- head: train a verification head on a frozen checkpoint ------------------------------------------------
 
 
-def load_with_head(checkpoint: Path, **overrides):
-    """The checkpoint as a policy with a (fresh) verification head, and the checkpoint's own preprocessor."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
-
-    cfg = PreTrainedConfig.from_pretrained(checkpoint)
-    for k, v in {"verify_head": "value", **overrides}.items():
-        setattr(cfg, k, v)
-    cfg.__post_init__()  # validate the overrides like the CLI would
-    policy = ADVLAPolicy.from_pretrained(checkpoint, config=cfg)
-    pre, post = make_pre_post_processors(cfg, pretrained_path=str(checkpoint),
-                                         preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    return policy, pre, post
-
-
-def train_head(policy, pre, loader, *, steps: int, lr: float, desc: str) -> tuple[list[dict], list]:
-    """AdamW on the policy's trainable parameters (the head alone under `verify_head_only`) through the same
-    `policy.forward` lerobot-train calls: 50 warm-up steps, cosine decay to 0 at `steps`, grad-norm clip 1.
-    Returns the history (every 100 steps: mean loss_head and head_pair_acc) and the trained parameters."""
-    from tqdm import tqdm
-
-    params = policy.get_optim_params()
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min(1.0, (i + 1) / 50) * 0.5 * (1 + math.cos(
-        math.pi * min(i, steps) / steps)))
-    history, window, i = [], [], 0
-    bar = tqdm(total=steps, desc=desc, leave=False)
-    while i < steps:
-        for raw in loader:
-            loss, info = policy.forward(pre(raw))
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, 1.0)
-            opt.step()
-            sched.step()
-            window.append((info["loss_head"], info["head_pair_acc"]))
-            i += 1
-            bar.update(1)
-            if i % 100 == 0 or i == steps:
-                lh, acc = np.mean(window, axis=0)
-                history.append({"step": i, "loss_head": float(lh), "head_pair_acc": float(acc)})
-                bar.set_postfix(loss=f"{lh:.3f}", pair_acc=f"{acc:.3f}")
-                window = []
-            if i >= steps:
-                break
-    bar.close()
-    return history, params
-
-
-def save_head_checkpoint(policy, pre, post, dest: Path, source: Path) -> None:
-    """The policy with its trained head as a normal checkpoint (runs and fine-tunes like any other)."""
-    policy.config.verify_head_only = False
-    dest.mkdir(parents=True, exist_ok=True)
-    policy.save_pretrained(dest)
-    pre.save_pretrained(dest)
-    post.save_pretrained(dest)
-    if (source / "train_config.json").exists():
-        shutil.copy(source / "train_config.json", dest / "train_config.json")
-
-
-def demo_chunks(out: Path, episodes: list[int], chunk_size: int, repo_id: str = vs.REPO_ID):
-    """The recorded episodes in <out>/dataset (default: the sweep's) as a LeRobotDataset whose `action` is the next
-    `chunk_size` actions."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    fps = LeRobotDataset(repo_id, root=out / "dataset", episodes=episodes).fps
-    return LeRobotDataset(repo_id, root=out / "dataset", episodes=episodes,
-                          delta_timestamps={"action": [i / fps for i in range(chunk_size)]})
-
-
-def add_head_training_args(p: argparse.ArgumentParser) -> None:
-    """The head-training flags (`train_head`'s schedule, `verify_head_train_drafts`, batch, seed) of both scripts."""
-    p.add_argument("--head-steps", type=int, default=800)
-    p.add_argument("--head-lr", type=float, default=1e-3)
-    p.add_argument("--head-train-drafts", type=int, default=8)
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-
-
 def stage_head(out: Path, args) -> dict:
     """Train the head alone on each budget's checkpoint; saves <out>/verify_head/<step>/pretrained_model."""
-    train_eps, _ = vs.episode_split()
+    train_eps, _ = sl.episode_split()
     logs = {}
     for step in args.head_budgets:
         dest = head_dir(out, step)
@@ -143,16 +61,16 @@ def stage_head(out: Path, args) -> dict:
             logs[step] = json.loads(log_path.read_text())
             continue
         torch.manual_seed(args.seed)
-        policy, pre, post = load_with_head(vs.checkpoint_dir(out, step), verify_head_only=True,
+        policy, pre, post = sl.load_with_head(sl.checkpoint_dir(out, step), verify_head_only=True,
                                            verify_head_train_drafts=args.head_train_drafts)
         policy.train()
-        ds = demo_chunks(out, train_eps, policy.config.chunk_size)
+        ds = sl.demo_chunks(out, train_eps, policy.config.chunk_size)
         loader = torch.utils.data.DataLoader(ds, batch_size=args.batch_size, shuffle=True, num_workers=1,
                                              drop_last=True, generator=torch.Generator().manual_seed(args.seed))
         t0 = time.perf_counter()
-        history, params = train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr,
+        history, params = sl.train_head(policy, pre, loader, steps=args.head_steps, lr=args.head_lr,
                                      desc=f"head @ {step}")
-        save_head_checkpoint(policy, pre, post, dest, vs.checkpoint_dir(out, step))
+        sl.save_head_checkpoint(policy, pre, post, dest, sl.checkpoint_dir(out, step))
         logs[step] = {"steps": args.head_steps, "lr": args.head_lr, "batch_size": args.batch_size,
                       "train_drafts": args.head_train_drafts, "wall_s": time.perf_counter() - t0, "history": history,
                       "trainable_params": sum(p.numel() for p in params)}
@@ -180,18 +98,18 @@ def measure_extensions(step: int, out: Path, args) -> dict[str, np.ndarray]:
     target chunk, so a change of frame selection fails loudly instead of pairing wrong rows.
     """
     from lerobot_policy_advla.verifier import draft_errors
-    from verifier import hold, load_policy
+    from studylib import hold, load_policy
 
     a = dict(np.load(out / "heldout" / f"{step:06d}.npz"))
     policy, pre = load_policy(head_dir(out, step), "cpu")
     model, cfg = policy.model, policy.config
     cfg.verify_rounds, cfg.verify_keep, cfg.renoise_time = args.rounds, args.keep, args.renoise_time
-    batches = vs.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)[: args.max_batches]
+    batches = sl.load_heldout_batches(out, cfg.chunk_size, args.max_frames, args.batch_size)[: args.max_batches]
     rec: dict[str, list] = {"head": [], "lm": []}
     for name in ROUND_VARIANTS:
         rec[f"{name}/errors"], rec[f"{name}/scores"] = [], []
     n0 = 0
-    for i, (raw, batch, prefix) in enumerate(vs.heldout_prefixes(policy, pre, batches)):
+    for i, (raw, batch, prefix) in enumerate(sl.heldout_prefixes(policy, pre, batches)):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B = target.shape[0]
         if not (np.array_equal(raw["episode_index"].numpy(), a["episode"][n0 : n0 + B])
@@ -217,9 +135,9 @@ def _rule_row(chosen: np.ndarray, random: np.ndarray, oracle: np.ndarray, episod
               score: np.ndarray | None, errors: np.ndarray) -> dict:
     d = chosen - random
     return {"mse": float(chosen.mean()), "minus_random": float(d.mean()),
-            "ci95_episodes": vs.cluster_ci(d, episodes), "beats_random_rate": float((d < 0).mean()),
+            "ci95_episodes": sl.cluster_ci(d, episodes), "beats_random_rate": float((d < 0).mean()),
             "share_of_oracle_gap": float(-d.mean() / max((random - oracle).mean(), 1e-12)),
-            "rank_corr_with_error": None if score is None else -vs._spearman(score, errors)}
+            "rank_corr_with_error": None if score is None else -sl.spearman_rows(score, errors)}
 
 
 def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], weights: list[float]) -> dict:
@@ -228,7 +146,7 @@ def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], wei
     N, M = errors.shape
     rows_idx = np.arange(N)
     random, oracle, episodes = errors.mean(1), errors.min(1), a["episode"]
-    sweep_rules = vs.rule_scores(a)
+    sweep_rules = sl.rule_scores(a)
     paper = sweep_rules["mean (paper)"]
     scores = {"mean (paper)": paper, "consensus (no VLM)": sweep_rules["consensus (no VLM)"], "head only": m["head"]}
     for w in weights:
@@ -239,9 +157,9 @@ def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], wei
         for ref in ("mean (paper)", "consensus (no VLM)"):
             if name != ref:
                 d = chosen[name] - chosen[ref]
-                row[f"minus {ref}"] = {"mean": float(d.mean()), "ci95_episodes": vs.cluster_ci(d, episodes)}
+                row[f"minus {ref}"] = {"mean": float(d.mean()), "ci95_episodes": sl.cluster_ci(d, episodes)}
     rules["draft_mean (no VLM; not a draft)"] = _rule_row(
-        vs.chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]), random, oracle, episodes, None, errors)
+        sl.chunk_mse(a["drafts"].mean(1), a["target"], a["is_pad"]), random, oracle, episodes, None, errors)
     rounds = {}
     for name in ROUND_VARIANTS:
         pe, ps = m[f"{name}/errors"], m[f"{name}/scores"]
@@ -255,7 +173,7 @@ def summarize_extensions(a: dict[str, np.ndarray], m: dict[str, np.ndarray], wei
             row.update(round=r, drafts_verified=k, pool_oracle=float(pe[:, :k].min(1).mean()),
                        new_drafts_mse=float(pe[:, r * M : k].mean()),
                        minus_round0={"mean": float((chosen - first).mean()),
-                                     "ci95_episodes": vs.cluster_ci(chosen - first, episodes)})
+                                     "ci95_episodes": sl.cluster_ci(chosen - first, episodes)})
             rounds[name].append(row)
     return {"frames": N, "episodes": int(np.unique(episodes).size), "num_drafts": M,
             "mse": {"expected_random (= diffusion, one draft)": float(random.mean()), "oracle": float(oracle.mean())},
@@ -302,8 +220,8 @@ def stage_sim(out: Path, args) -> dict:
         if not path.exists():
             t0 = time.perf_counter()
             chosen = {k: v for k, v in variants(args.rounds).items() if not args.sim_variants or k in args.sim_variants}
-            res = vs.evaluate_variants(head_dir(out, step), chosen, args)
-            res["paired_differences"] = vs._all_paired(res)
+            res = sl.evaluate_variants(head_dir(out, step), chosen, args)
+            res["paired_differences"] = sl.all_paired(res)
             common.write_json(path, res)
             print(f"sim {step}: {time.perf_counter() - t0:.0f} s " + ", ".join(
                 f"{m} {r['successes']}/{r['episodes']}" for m, r in res["modes"].items()), flush=True)
@@ -312,13 +230,13 @@ def stage_sim(out: Path, args) -> dict:
 
 
 def stage_latency(out: Path, args) -> dict:
-    from verifier import load_policy
+    from studylib import load_policy
 
     step = max(args.head_budgets)
     policy, pre = load_policy(head_dir(out, step), "cpu")
     policy.config.verify_keep, policy.config.renoise_time = args.keep, args.renoise_time
-    batches = vs.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
-    rows = vs.time_variants(policy, pre, batches, variants(args.rounds), args.latency_rounds, args.num_drafts)
+    batches = sl.load_heldout_batches(out, policy.config.chunk_size, args.latency_frames, 1)
+    rows = sl.time_variants(policy, pre, batches, variants(args.rounds), args.latency_rounds, args.num_drafts)
     base = rows["diffusion"]["median_ms"]
     for r in rows.values():
         r["median_vs_diffusion"] = r["median_ms"] / base
@@ -327,7 +245,7 @@ def stage_latency(out: Path, args) -> dict:
 
 # ---- report ----------------------------------------------------------------------------------------------------
 
-README_BEGIN = "<!-- VERIFY-EXTENSIONS:BEGIN (benchmarks/verify_extensions.py report) -->"
+README_BEGIN = "<!-- VERIFY-EXTENSIONS:BEGIN (experiments/verify_extensions.py report) -->"
 README_END = "<!-- VERIFY-EXTENSIONS:END -->"
 
 
@@ -343,7 +261,7 @@ def _ci(ci) -> str:
 def render_markdown(result: dict) -> str:
     lines = ["# Verification extensions (issue 13): learned verification head and multi-round verification", "",
              f"Command: `{result['command']}`", "", f"Machine: {common.machine_line(result['machine'])}.", "",
-             "Weights: the verification sweep's checkpoints (benchmarks/verification_sweep.py), each with a "
+             "Weights: the verification sweep's checkpoints (experiments/verification_sweep.py), each with a "
              "`verify_head=value` head trained alone on the sweep's training episodes (backbone and expert frozen). "
              "Held-out: the sweep's frames and the *same* M = 8 drafts it stored; chosen - random is the chosen "
              "draft's MSE minus the mean MSE of the frame's drafts (= one unverified draft, `diffusion`), 95% CI "
@@ -402,7 +320,7 @@ def readme_summary(result: dict) -> str:
     res0 = result["heldout"][steps[-1]]
     rows = ["", f"Held-out chunk error on the verification sweep's checkpoints ({res0['frames']} frames of the held-out "
             "episodes, the same 8 drafts under every rule; chosen - random MSE [95% CI over episodes], < 0 = better "
-            f"than `diffusion`; [full report](benchmarks/results/verify_extensions.md); machine: "
+            f"than `diffusion`; [full report](../experiments/results/verify_extensions.md); machine: "
             f"{common.machine_line(result['machine'])}):", "",
             "| steps | paper (perplexity) | consensus (no VLM) | head only (no LM pass) | perplexity + 1 x head | "
             "head only - paper | head only - consensus | rank corr. paper / consensus / head |",
@@ -471,7 +389,7 @@ def parse_args(argv=None):
     p.add_argument("stage", choices=["head", "heldout", "sim", "latency", "report", "all"])
     p.add_argument("--out", type=Path, default=Path("outputs/verification_sweep"))
     p.add_argument("--head-budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(HEAD_BUDGETS))
-    add_head_training_args(p)
+    sl.add_head_training_args(p)
     p.add_argument("--num-drafts", type=int, default=8)
     p.add_argument("--max-frames", type=int, default=256, help="must be the sweep's (its stored drafts are reused)")
     p.add_argument("--max-batches", type=int, default=None, help="only the first held-out batches (smoke runs)")
@@ -487,10 +405,10 @@ def parse_args(argv=None):
     p.add_argument("--sim-max-steps", type=int, default=150)
     p.add_argument("--latency-frames", type=int, default=32)
     p.add_argument("--latency-rounds", type=int, default=3)
-    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verify_extensions")
+    p.add_argument("--results", type=Path, default=sl.RESULTS_DIR / "verify_extensions")
     p.add_argument("--readme", type=lambda v: Path(v) if v else None,
-                   default=Path(__file__).resolve().parent.parent / "README.md",
-                   help="README whose VERIFY-EXTENSIONS block `report` rewrites ('' to skip)")
+                   default=sl.FINDINGS,
+                   help="the file (docs/findings.md) whose VERIFY-EXTENSIONS block `report` rewrites ('' to skip)")
     return p.parse_args(argv)
 
 
@@ -523,9 +441,7 @@ def main(argv=None) -> int:
         common.write_outputs(args.results, result, render_markdown(result))
         plot(result, args.results.with_suffix(".png"))
         if args.readme:
-            from report import replace_between
-
-            replace_between(args.readme, README_BEGIN, README_END, readme_summary(result))
+            sl.write_block(args.readme, README_BEGIN, README_END, readme_summary(result))
     return 0
 
 

@@ -5,7 +5,7 @@ beats the paper's argmin-perplexity draft at every budget, by more than verifica
 That is what a scripted, deterministic demonstrator predicts: its chunk given the observation has (nearly) no
 spread, so the drafts' spread is the drafter's error and averaging removes it; picking one draft cannot.
 Verification earns its cost only if it adds something on top of the mean. This script measures exactly that, on
-the *same* drafts the sweep stored (benchmarks/verification_sweep.py `heldout`):
+the *same* drafts the sweep stored (experiments/verification_sweep.py `heldout`):
 
     candidates  = the M stored drafts + their mean (+ the one-Euler-step draft: the expert's own E[a | obs])
     rules       argmin perplexity over the M drafts (the paper; recomputed, checked against the stored scores),
@@ -15,9 +15,9 @@ the *same* drafts the sweep stored (benchmarks/verification_sweep.py `heldout`):
 Every rule is paired per frame with `draft_mean` and with the paper's rule; 95% CIs resample whole held-out
 episodes (`cluster_ci`). The paper's score (mean log-likelihood over the full vocabulary) throughout.
 
-    python benchmarks/verify_mean.py [--sweep outputs/verification_sweep] [--budgets 300,600,1200,1800,3000]
+    python experiments/verify_mean.py [--sweep outputs/verification_sweep] [--budgets 300,600,1200,1800,3000]
 
-It writes benchmarks/results/verify_mean.{json,md} and the README's VERIFY-MEAN block.
+It writes experiments/results/verify_mean.{json,md} and the README's VERIFY-MEAN block.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import studylib as sl  # noqa: E402  (also puts benchmarks/ on the path)
 import common  # noqa: E402
-import verification_sweep as vs  # noqa: E402
 
 RULES = ("paper (argmin over drafts)", "argmin over drafts + mean", "argmin over drafts + mean + one-step",
          "draft_mean (no verify)", "one-step draft (no verify)")
@@ -44,15 +44,15 @@ RULES = ("paper (argmin over drafts)", "argmin over drafts + mean", "argmin over
 @torch.no_grad()
 def measure_budget(sweep: Path, step: int, args) -> dict[str, np.ndarray]:
     """Per frame: the error of every candidate and its verify score, on the drafts stored for `step`."""
-    from verifier import chunk_error, load_policy
+    from studylib import chunk_error, load_policy
 
     stored = dict(np.load(sweep / "heldout" / f"{step:06d}.npz"))
-    policy, pre = load_policy(vs.checkpoint_dir(sweep, step), "cpu")
+    policy, pre = load_policy(sl.checkpoint_dir(sweep, step), "cpu")
     model, cfg = policy.model, policy.config
-    batches = vs.load_heldout_batches(sweep, cfg.chunk_size, args.max_frames, args.batch_size)
+    batches = sl.load_heldout_batches(sweep, cfg.chunk_size, args.max_frames, args.batch_size)
     rec: dict[str, list] = {"errors": [], "scores": [], "episode": []}
     start = 0
-    for raw, batch, prefix in vs.heldout_prefixes(policy, pre, batches):
+    for raw, batch, prefix in sl.heldout_prefixes(policy, pre, batches):
         target, is_pad = batch["action"], batch["action_is_pad"]
         B = target.shape[0]
         drafts = torch.from_numpy(stored["drafts"][start:start + B])  # (B, M, H, A) the sweep's own drafts
@@ -90,9 +90,9 @@ def summarize(a: dict[str, np.ndarray]) -> dict:
         out["rules"][name] = {
             "mse": float(err.mean()),
             "minus_draft_mean": float((err - base_mean).mean()),
-            "ci95_minus_draft_mean": vs.cluster_ci(err - base_mean, a["episode"]),
+            "ci95_minus_draft_mean": sl.cluster_ci(err - base_mean, a["episode"]),
             "minus_paper": float((err - base_paper).mean()),
-            "ci95_minus_paper": vs.cluster_ci(err - base_paper, a["episode"]),
+            "ci95_minus_paper": sl.cluster_ci(err - base_paper, a["episode"]),
             **({"picked_mean": float((pick[name] == M).mean()), "picked_one_step": float((pick[name] == M + 1).mean())}
                if name in pick else {}),
         }
@@ -105,7 +105,7 @@ def summarize(a: dict[str, np.ndarray]) -> dict:
 def render_markdown(result: dict) -> str:
     lines = ["# Verification against the cheap ensemble: the drafts' mean as a candidate", "",
              f"Command: `{result['command']}`", "", f"Machine: {common.machine_line(result['machine'])}.", "",
-             "Held-out frames and drafts of `benchmarks/verification_sweep.py` (its `heldout` stage, stored per "
+             "Held-out frames and drafts of `experiments/verification_sweep.py` (its `heldout` stage, stored per "
              "budget), the paper's score (mean log-likelihood, full vocabulary). MSE in normalized action units; "
              "differences paired per frame, 95% CI over held-out episodes. `one-step draft` = one Euler step from "
              "noise (the expert's estimate of E[a | obs]). `mean rank` = how many of the M drafts score above "
@@ -124,7 +124,7 @@ def render_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-README_BEGIN = "<!-- VERIFY-MEAN:BEGIN (benchmarks/verify_mean.py) -->"
+README_BEGIN = "<!-- VERIFY-MEAN:BEGIN (experiments/verify_mean.py) -->"
 README_END = "<!-- VERIFY-MEAN:END -->"
 
 
@@ -142,15 +142,13 @@ def readme_summary(result: dict) -> str:
     return "\n".join([
         "", "Every rule minus `draft_mean` (the mean of the same M = 8 drafts, no verify pass), held-out MSE in "
         "normalized units, paired per frame, 95% CI over the 8 held-out episodes (> 0: worse than the mean; "
-        "[full report](benchmarks/results/verify_mean.md); machine: " + machine + "):", "",
+        "[full report](../experiments/results/verify_mean.md); machine: " + machine + "):", "",
         common.markdown_table(["steps", "draft_mean MSE", "random draft - mean", *names.values(),
                                "verifier picked the mean"], rows), ""])
 
 
 def update_readme(readme: Path, summary: str) -> None:
-    from report import replace_between
-
-    replace_between(readme, README_BEGIN, README_END, summary)
+    sl.write_block(readme, README_BEGIN, README_END, summary)
 
 
 def _ci(ci) -> str:
@@ -160,12 +158,12 @@ def _ci(ci) -> str:
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sweep", type=Path, default=Path("outputs/verification_sweep"))
-    p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(vs.DEFAULT_BUDGETS))
+    p.add_argument("--budgets", type=lambda s: [int(x) for x in s.split(",")], default=list(sl.DEFAULT_BUDGETS))
     p.add_argument("--max-frames", type=int, default=256)
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--results", type=Path, default=common.RESULTS_DIR / "verify_mean")
+    p.add_argument("--results", type=Path, default=sl.RESULTS_DIR / "verify_mean")
     p.add_argument("--readme", type=lambda v: Path(v) if v else None,
-                   default=Path(__file__).resolve().parent.parent / "README.md",
+                   default=sl.FINDINGS,
                    help="rewrite its VERIFY-MEAN block ('' to skip)")
     return p.parse_args(argv)
 

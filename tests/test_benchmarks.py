@@ -7,7 +7,6 @@ numbers themselves: those are measurements, recorded under benchmarks/results/ b
 The verifier ablations run on a checkpoint trained here by `lerobot-train` (a few steps, the last dataset episode
 held out) and on its `--policy.action_codec=bins` sibling for the codec ablation (trained in-process on the same
 episodes). The simulation benchmark runs an untrained checkpoint with MetaWorld's features for a few steps.
-`test_optimized_inference_matches_the_legacy_code` is the behavioural check of the inference optimizations.
 """
 
 from __future__ import annotations
@@ -104,8 +103,7 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
     res = _read(stem)
     _check_machine(res["machine"])
     rows = res["rows"]
-    assert {"adv M=1", "adv M=8", "diffusion", "ar (with fallback)", "ar (pure)", "smolvla 10 steps",
-            "adv M=8 (before)"} <= set(rows)
+    assert {"adv M=1", "adv M=8", "diffusion", "ar (with fallback)", "ar (pure)", "smolvla 10 steps"} <= set(rows)
     assert "ar" not in rows  # never an `ar` latency without its fallback rate
     assert any(name.startswith("ar@T=") for name in rows)
     fb, pure = rows["ar (with fallback)"], rows["ar (pure)"]
@@ -161,7 +159,7 @@ def test_latency_phase_recipe_is_sample_actions():
     setup = common.PolicySetup(features=common.Features(image_size=32, state_dim=4, action_dim=4), chunk_size=8)
     policy, pre = common.build_advla(setup, **{k: v for k, v in TINY_OVERRIDES.items() if k != "chunk_size"})
     batch = pre(setup.features.raw_batch(2, seed=3))
-    inputs = (policy._images(batch), *policy._prompt(batch))
+    inputs = policy.prepare_inputs(batch)
     noise = latency.smooth_noise(2, 4, 8, 4, torch.Generator().manual_seed(0))
     clock = latency.PhaseClock(torch.device("cpu"))
     index, chosen = latency.adv_phases(policy.model, *inputs, noise, clock)
@@ -184,44 +182,6 @@ def test_smolvlm2_500m_size_has_the_real_parameter_count(smolvlm_tokenizer_json)
     n = sum(p.numel() for p in model.parameters())
     assert 480e6 < n < 530e6, n
     assert cfg.text_config.num_hidden_layers == 32 and cfg.vision_config.image_size == 512
-
-
-@pytest.mark.parametrize("tokenizer", ["tiny", "smollm2"])
-@torch.no_grad()
-def test_optimized_inference_matches_the_legacy_code(tokenizer, request, tmp_path):
-    """The optimizations (cache expansion by views, log-probs as logit - logsumexp in verify, the LM head
-    restricted to the grammar's tokens in AR decoding, grammar ids built once) change costs only: the same verify
-    scores (to float rounding) and ranking, the same decoded text, as the previous code."""
-    import common
-    import latency
-    import legacy_inference
-
-    from lerobot_policy_advla.modeling_advla import expand_cache
-
-    setup = common.PolicySetup(features=common.Features(image_size=32, state_dim=4, action_dim=4), chunk_size=8)
-    overrides = {k: v for k, v in TINY_OVERRIDES.items() if k != "chunk_size"}
-    if tokenizer == "smollm2":  # SmolLM2's 49k vocabulary, through a local SmolVLM folder of the same sizes
-        request.getfixturevalue("smolvlm_tokenizer_json")
-        common.prepare_folder(setup, tmp_path, common.advla_config(setup, **overrides))
-        overrides.update(vlm_model_name=str(setup.folder), load_vlm_weights=False)
-    policy, pre = common.build_advla(setup, **overrides, max_action_tokens=64)
-    model = policy.model
-    batch = pre(setup.features.raw_batch(2, seed=5))
-    inputs = (policy._images(batch), *policy._prompt(batch))
-    prefix = model.prefill(*inputs)
-    new_cache, old_cache = expand_cache(prefix.cache, 3), legacy_inference.expand_cache(prefix.cache, 3)
-    assert all(torch.equal(a, b) for a, b in zip(_tensors(new_cache), _tensors(old_cache), strict=True))
-    drafts = model.draft(prefix, 4, noise=latency.smooth_noise(2, 4, 8, 4, torch.Generator().manual_seed(1)))
-    run_new = lambda: (model.verify(prefix, drafts), model.decode_ar(prefix))  # noqa: E731
-    (scores, ar), (scores_old, ar_old) = run_new(), legacy_inference.patched(model, run_new)()
-    torch.testing.assert_close(scores, scores_old, atol=1e-5, rtol=0)  # logsumexp form of the same log-probs
-    assert torch.equal(scores.argsort(1), scores_old.argsort(1))  # same ranking of the drafts
-    assert ar.texts == ar_old.texts and torch.equal(ar.valid, ar_old.valid)
-    assert all(t.strip() for t in ar.texts)  # something was decoded
-
-
-def _tensors(cache) -> list[torch.Tensor]:
-    return [t for k, v, _ in cache for t in (k, v)]
 
 
 # ---- training throughput -------------------------------------------------------------------------------------

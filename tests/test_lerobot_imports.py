@@ -1,4 +1,4 @@
-"""Every `lerobot` import in the package, the tests and the benchmarks resolves on the installed LeRobot.
+"""Every `lerobot` import in the package, the tests, the benchmarks and the experiments resolves on the installed LeRobot.
 
 Module-level imports fail loudly at import time, but most LeRobot imports here are local to a function (heavy
 modules load on first use), so a name LeRobot removed (0.6.1's `envs.configs.MetaworldEnv`, `async_inference`,
@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = sorted([*(ROOT / "lerobot_policy_advla").rglob("*.py"), *(ROOT / "tests").rglob("*.py"),
-                  *(ROOT / "benchmarks").glob("*.py")])
+                  *(ROOT / "benchmarks").glob("*.py"), *(ROOT / "experiments").glob("*.py")])
 
 
 def lerobot_imports(path: Path) -> list[tuple[int, str, str | None]]:
@@ -46,6 +46,11 @@ def unresolved(imports: list[tuple[int, str, str | None]]) -> list[str]:
             except ImportError:
                 bad.append(f"line {line}: from {module} import {name}: no such name")
     return bad
+
+
+def test_the_scan_covers_the_benchmarks_and_the_experiments():
+    scanned = {p.parent.name for p in SOURCES}
+    assert {"benchmarks", "experiments"} <= scanned and ROOT / "experiments" / "studylib.py" in SOURCES
 
 
 def test_the_scan_sees_a_removed_name(tmp_path):

@@ -1,4 +1,4 @@
-"""benchmarks/masked_sweep.py's analysis on synthetic arrays: drafter views, fused vs argmin, who wins in `both`."""
+"""experiments/masked_sweep.py's analysis on synthetic arrays: drafter views, fused vs argmin, who wins in `both`."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import masked_sweep as ms  # noqa: E402
+
+pytestmark = pytest.mark.slow  # a study, not the product: the heavy tier (`pytest -m slow`)
 
 
 def _arrays(confidence_aligned: bool, n: int = 48, m: int = 4, seed: int = 0) -> dict:

@@ -1,4 +1,4 @@
-"""benchmarks/multimodal_faucet.py's task: the premise of the benchmark (either expert solves it, the mean of the
+"""experiments/multimodal_faucet.py's task: the premise of the benchmark (either expert solves it, the mean of the
 two does not), its success rule against MetaWorld's own, the labels of both modes, and the report's pairing."""
 
 from __future__ import annotations
@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 pytest.importorskip("metaworld")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import multimodal_faucet as mf  # noqa: E402
 
-pytestmark = pytest.mark.filterwarnings("ignore:Constant:UserWarning")
+# a study, not the product: the heavy tier (`pytest -m slow`)
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore:Constant:UserWarning")]
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +127,7 @@ def test_runs_on_later_seeds_pool_into_one_row_and_refuse_a_seed_twice():
         mf.pool_runs(a, a)
 
 
-@pytest.mark.slow  # ~15 s: a policy, 3 chunk boundaries with rendering and 6 expert labels
+# ~15 s: a policy, 3 chunk boundaries with rendering and 6 expert labels
 def test_one_closed_loop_episode_scores_every_rule_on_the_same_drafts(menv):
     """The eval loop end to end with a tiny random-init policy (the recorder's camera key and 128 px frames):
     every chunk boundary scores every rule, the executed rule's chunk is the one stepped, and the episode stops

@@ -1,4 +1,4 @@
-"""benchmarks/onpolicy_head.py's bookkeeping: sim rows from several files paired by (task, seed), and the head's
+"""experiments/onpolicy_head.py's bookkeeping: sim rows from several files paired by (task, seed), and the head's
 training mixture drawn at its shares (synthetic data, no model, no simulator)."""
 
 from __future__ import annotations
@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import onpolicy_head as oh  # noqa: E402
+
+pytestmark = pytest.mark.slow  # a study, not the product: the heavy tier (`pytest -m slow`)
 
 
 def _sim(seeds: list[int], succ: dict[str, list[bool]], tasks=("t1", "t2")) -> dict:

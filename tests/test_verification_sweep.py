@@ -8,8 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import studylib as sl  # noqa: E402
 import verification_sweep as vs  # noqa: E402
+
+pytestmark = pytest.mark.slow  # a study, not the product: the heavy tier (`pytest -m slow`)
 
 
 def _arrays(aligned: bool, n: int = 64, m: int = 8, h: int = 5, a: int = 2, t: int = 12, seed: int = 0) -> dict:
@@ -19,7 +22,7 @@ def _arrays(aligned: bool, n: int = 64, m: int = 8, h: int = 5, a: int = 2, t: i
     scale = rng.permutation(np.tile(np.linspace(0.1, 1.0, m), (n, 1)).T).T  # (n, m) noise size per draft
     drafts = target[:, None] + scale[..., None, None] * rng.normal(size=(n, m, h, a))
     is_pad = np.zeros((n, h), bool)
-    errors = vs.chunk_mse(drafts.reshape(n * m, h, a), np.repeat(target, m, 0), np.repeat(is_pad, m, 0)).reshape(n, m)
+    errors = sl.chunk_mse(drafts.reshape(n * m, h, a), np.repeat(target, m, 0), np.repeat(is_pad, m, 0)).reshape(n, m)
     per_token = (-errors if aligned else errors)[..., None] / t  # (n, m, 1): the same log-prob on every token
     return {
         "drafts": drafts, "target": target, "is_pad": is_pad, "errors": errors,
@@ -48,13 +51,13 @@ def test_heldout_summary_separates_an_informative_score_from_an_inverted_one(ali
 
 
 def test_episode_split_holds_out_the_last_episodes_of_every_task():
-    train, held = vs.episode_split(n_tasks=2, per_task=4, held_out=1)
+    train, held = sl.episode_split(n_tasks=2, per_task=4, held_out=1)
     assert held == [3, 7] and train == [0, 1, 2, 4, 5, 6]
 
 
 def test_adaptive_replay_stops_on_its_quantile_share_and_counts_drafts():
     a = _arrays(True)
-    rows = vs.adaptive_rows(a, vs.rule_scores(a)["mean (paper)"])
+    rows = vs.adaptive_rows(a, sl.rule_scores(a)["mean (paper)"])
     assert [r["quantile"] for r in rows] == [0.5, 0.67, 0.8, 0.9]
     assert all(abs(r["stopped"] - r["quantile"]) < 0.05 for r in rows)
     assert all(r["drafts_per_chunk"] == pytest.approx(2 * r["stopped"] + 8 * (1 - r["stopped"])) for r in rows)
@@ -69,10 +72,10 @@ def test_held_out_measurement_runs_on_a_real_checkpoint(tiny_checkpoint, tmp_pat
     (out / "train" / "checkpoints" / "000030").mkdir(parents=True)
     (out / "dataset").symlink_to(tiny_checkpoint["dataset"])
     (out / "train" / "checkpoints" / "000030" / "pretrained_model").symlink_to(tiny_checkpoint["ckpt"])
-    monkeypatch.setattr(vs, "REPO_ID", "local/advla_tiny")
-    monkeypatch.setattr(vs, "episode_split", lambda: ([0, 1, 2], [3]))
+    monkeypatch.setattr(sl, "REPO_ID", "local/advla_tiny")
+    monkeypatch.setattr(sl, "episode_split", lambda: ([0, 1, 2], [3]))
     args = argparse.Namespace(max_frames=6, batch_size=3, num_drafts=3, seed=0, max_tokens=4096)
-    arrays = vs.measure_checkpoint(vs.checkpoint_dir(out, 30), out, args)
+    arrays = vs.measure_checkpoint(sl.checkpoint_dir(out, 30), out, args)
     assert arrays["errors"].shape == (6, 3) and np.isfinite(arrays["errors"]).all()
     mask = arrays["tok_mask"].astype(bool)
     # grammar-only log-probs renormalize over fewer tokens: never below the full-vocabulary ones
@@ -84,7 +87,7 @@ def test_held_out_measurement_runs_on_a_real_checkpoint(tiny_checkpoint, tmp_pat
 
 
 def test_verify_mean_summary_scores_the_mean_as_a_candidate_and_pairs_every_rule_per_frame():
-    """benchmarks/verify_mean.py: candidates = M drafts + their mean + the one-step draft. A score that favours
+    """experiments/verify_mean.py: candidates = M drafts + their mean + the one-step draft. A score that favours
     the mean must pick it (and then equal draft_mean exactly); one that ignores it must not; every rule's
     difference to draft_mean is paired frame by frame. In-test mutation: the one-step draft's errors taken from
     other frames (same values, broken pairing) must change its interval against draft_mean."""
@@ -112,7 +115,7 @@ def test_verify_mean_summary_scores_the_mean_as_a_candidate_and_pairs_every_rule
 
 def _sim_run(seeds: list[int], succ: dict[str, list[bool]]) -> dict:
     per_task = {t: {n: {"successes": list(v), "seeds": list(seeds), "wall_s": 1.0} for n, v in succ.items()}
-                for t in vs.TASKS}
+                for t in sl.TASKS}
     return {"modes": {n: {} for n in succ}, "per_task": per_task}
 
 
@@ -121,8 +124,8 @@ def test_pool_sim_adds_later_seeds_pairs_per_episode_and_refuses_a_seed_counted_
     extra = _sim_run([2, 3], {"adv": [True, True], "diffusion": [True, False]})
     pooled = vs.pool_sim(base, extra)
     assert set(pooled["modes"]) == {"adv", "diffusion"}  # smolvla ran on the first seeds only: left out
-    n = 4 * len(vs.TASKS)
-    assert pooled["modes"]["adv"]["episodes"] == n and pooled["modes"]["adv"]["successes"] == 3 * len(vs.TASKS)
+    n = 4 * len(sl.TASKS)
+    assert pooled["modes"]["adv"]["episodes"] == n and pooled["modes"]["adv"]["successes"] == 3 * len(sl.TASKS)
     d = pooled["paired_differences"]["adv - diffusion"]
     assert d["n"] == n and d["points"] == pytest.approx(50.0)
     with pytest.raises(ValueError, match="in both runs"):
