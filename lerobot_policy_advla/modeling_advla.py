@@ -230,18 +230,7 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
                 "drafts would ignore the previous chunk). Use --policy.verify_rounds=0 with --inference.type=rtc."
             )
 
-    # ---- names kept for callers outside the package that have not moved yet (/work/notes/api-changes.md) --------
-
-    def _verify_and_select(self, prefix: Prefix, drafts: Tensor, generator=None, confidence: Tensor | None = None,
-                           coherence_tail: Tensor | None = None) -> ADVLAOutput:
-        return self.verify_and_select(prefix, drafts, generator, confidence=confidence, coherence_tail=coherence_tail)
-
-    def _sample_coherent_adaptive(self, prefix: Prefix, M: int, tail: Tensor, **kwargs) -> ADVLAOutput:
-        accept = rule_for("coherent").adaptive_test(self.config, tail)
-        return self.sample_adaptive(prefix, M, accept, coherence_tail=tail, **kwargs)
-
-    def _constrained_argmax(self, logits: Tensor, text: str) -> tuple[int, str] | None:
-        return self.constrained_argmax(logits, text)
+    # ---- names kept for tests/test_masked_drafter.py until it moves (/work/notes/api-changes.md) -----------------
 
     def _attention_mask(self, allowed: Tensor, dtype: torch.dtype) -> Tensor:
         return self.block_attention_mask(allowed, dtype)
@@ -675,7 +664,7 @@ class ADVLAPolicy(PreTrainedPolicy):
             d["verify_passes"] = out.verify_passes
         return d
 
-    def _diagnostics(self, out: ADVLAOutput) -> dict[str, float | list]:  # kept for callers that have not moved
+    def _diagnostics(self, out: ADVLAOutput) -> dict[str, float | list]:  # kept until test_masked_drafter moves
         return self.diagnostics(out)
 
     # ---- PEFT hook (LeRobot's wrap_with_peft calls it; the Hub model card is hub.py's, from the config alone) --

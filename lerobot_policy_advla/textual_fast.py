@@ -1,6 +1,6 @@
 """Action codecs: a normalized action chunk (H, A) <-> one line of text the VLM tokenizes.
 
-Textual FAST (method.md section 4; the grammar is ours): orthonormal DCT-II over time per action dim, times
+Textual FAST (method.md section 4): orthonormal DCT-II over time per action dim, times
 `scale`, rounded, flattened frequency-major (index k*A + d), trailing zeros dropped, written as signed decimals.
 The ablation codec `bins_*` is VLA-0 style: each value clipped to [-1, 1] -> one of `num_bins` uniform bins,
 written time-major (index h*A + d), always exactly H*A numbers.
