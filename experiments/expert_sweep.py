@@ -74,7 +74,7 @@ def advla_rows(checkpoint: Path, batches: list[dict], settings: dict[str, dict],
     ({name: {"num_steps": k, "temperature": T}}; missing keys: the checkpoint's own num_steps, T = 1).
 
     `sample_actions`' own steps, shared where they coincide: one `prefill` per batch (independent of the
-    sampler), per setting one `draft_with_confidence` of the M drafts, then `_verify_and_select` (argmin) and
+    sampler), per setting one `draft_with_confidence` of the M drafts, then `verify_and_select` (argmin) and
     the draft mean; `diffusion` is the first draft (its noise is the first draft's: `sample_actions(mode=
     "diffusion", noise=noise[:, :1])` computes the same chunk, drafts being independent given their noise).
     One generator (seeded like the sweep's `stage_smolvla_heldout`) draws one (B, M, H, A) noise per batch,

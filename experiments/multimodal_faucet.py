@@ -26,7 +26,7 @@ Stages (each writes into --out; `all` runs them in order, skipping what exists):
   `--calibration` runs on seeds from `CALIBRATION_SEED` into calibration/ (never pooled into the report);
 - `calibrate`: `coherent_a1`'s threshold from a `--calibration` run of `coherent` (label-free) and an open-loop
   table of what other quantiles would have done;
-- `report`: experiments/results/multimodal_faucet.{json,md,png} and the README block.
+- `report`: experiments/results/multimodal_faucet.{json,md,png} and its block in docs/findings.md.
 
     python experiments/multimodal_faucet.py all [--out outputs/multimodal_faucet]
 """
@@ -688,7 +688,8 @@ def episode_latency(r: dict) -> dict:
 
 
 def readme_summary(r: dict) -> str:
-    """The README block: one row per executed rule, each budget's successes and its paired difference to `first`."""
+    """The block in docs/findings.md: one row per executed rule, each budget's successes and its paired
+    difference to `first`."""
     budgets = list(r["budgets"])
     header = ["executed chunk"]
     for b in budgets:

@@ -23,7 +23,8 @@ head, steps, batch, learning rate and seed trained on the demonstrations alone.
              eval_policy on the sweep's (task, seed) episodes (its `sim` protocol, fast renderer)
     report   the sim rows beside the stored `adv` / `diffusion` / draft-mean rows of the same 80 episodes (the sweep's
              seeds 1000-1004 and sweep_seeds' 1005-1019), paired by (task, seed); the closed-loop rows of every
-             `rank --follow` run; experiments/results/onpolicy_head_<steps>.{json,md,png} and the README block
+             `rank --follow` run; experiments/results/onpolicy_head_<steps>.{json,md,png} and its block in
+             docs/findings.md
 
     python experiments/onpolicy_head.py collect|train|rank|sim|report [--steps 1200]
 """
@@ -405,7 +406,7 @@ README_BEGIN, README_END = "<!-- ONPOLICY-HEAD:BEGIN (experiments/onpolicy_head.
 
 
 def readme_summary(r: dict, stem: Path) -> str:
-    """The README block: ranking on policy-visited states, success in both harnesses, paired differences."""
+    """The block in docs/findings.md: ranking on policy-visited states, success in both harnesses, paired differences."""
     ci = lambda v, c: f"{v:+.4f} [{c[0]:+.4f}, {c[1]:+.4f}]"  # noqa: E731
     pts = lambda d: f"{d['points']:+.1f} [{d['ci95_points'][0]:+.1f}, {d['ci95_points'][1]:+.1f}]"  # noqa: E731
     rel = Path(os.path.relpath(stem, sl.FINDINGS.parent)).as_posix()  # the link from docs/findings.md

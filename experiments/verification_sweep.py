@@ -27,7 +27,7 @@ Stages (each writes into --out; `all` runs them in order, skipping what exists):
 - `smolvla`: LeRobot's SmolVLA trained on the same episodes/steps/schedule, held-out chunk error of it and of
   ADVLA's rules in raw action units;
 - `report`: JSON + markdown + one PNG (success vs steps per variant; verifier gain vs steps), and the block
-  between the README's VERIFICATION-SWEEP markers.
+  between the VERIFICATION-SWEEP markers of docs/findings.md.
 
 `all` took about 2.5 h on the 2-core CPU box (recording 24 min, ADVLA training 35, SmolVLA 9, held-out analysis
 2-3 min per budget, simulation 15-25 min per budget, under load).
@@ -593,7 +593,7 @@ SUMMARY_RULES = ("mean (paper)", "sum", "consensus (no VLM)", "verified_consensu
 
 
 def readme_summary(result: dict) -> str:
-    """The headline tables for the top-level README (written between its VERIFICATION-SWEEP markers)."""
+    """The headline tables of docs/findings.md (written between its VERIFICATION-SWEEP markers)."""
     rows = []
     for step, h in result["heldout"].items():
         r = h["rules"]

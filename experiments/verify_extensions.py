@@ -315,7 +315,7 @@ def render_markdown(result: dict) -> str:
 
 
 def readme_summary(result: dict) -> str:
-    """The README block: every budget's headline rows, written by `report` (never by hand)."""
+    """The block in docs/findings.md: every budget's headline rows, written by `report` (never by hand)."""
     steps = sorted(result["heldout"], key=int)
     res0 = result["heldout"][steps[-1]]
     rows = ["", f"Held-out chunk error on the verification sweep's checkpoints ({res0['frames']} frames of the held-out "

@@ -17,7 +17,7 @@ episodes (`cluster_ci`). The paper's score (mean log-likelihood over the full vo
 
     python experiments/verify_mean.py [--sweep outputs/verification_sweep] [--budgets 300,600,1200,1800,3000]
 
-It writes experiments/results/verify_mean.{json,md} and the README's VERIFY-MEAN block.
+It writes experiments/results/verify_mean.{json,md} and the VERIFY-MEAN block of docs/findings.md.
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ README_END = "<!-- VERIFY-MEAN:END -->"
 
 
 def readme_summary(result: dict) -> str:
-    """The README's block: every rule minus `draft_mean` per budget (the table a user should read first)."""
+    """The block in docs/findings.md: every rule minus `draft_mean` per budget (the table a user should read first)."""
     names = {RULES[0]: "paper `adv` (argmin)", RULES[1]: "argmin over drafts + their mean",
              RULES[4]: "one Euler step (`diffusion`, `num_steps=1`)"}
     rows = []

@@ -1,4 +1,5 @@
-"""benchmarks/report.py labels every copied results table with the LeRobot version its JSON was measured on."""
+"""benchmarks/report.py labels every copied results table with the LeRobot version its JSON was measured on, and
+every generated block (docs/findings.md, docs/benchmarks.md) is what its writer writes from the stored results."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import report  # noqa: E402
 
@@ -35,9 +37,34 @@ def test_each_copied_table_names_the_lerobot_version_of_its_own_json(tmp_path):
 
 
 def test_the_committed_results_all_name_a_lerobot_version():
-    """Every committed results JSON says which LeRobot it was measured on (or is a pure computation, listed)."""
-    results = Path(__file__).resolve().parents[1] / "benchmarks" / "results"
+    """Every committed results JSON (benchmarks/ and experiments/) says which LeRobot it was measured on (or is a
+    pure computation, listed)."""
+    root = Path(__file__).resolve().parents[1]
     no_lerobot = {"backbone_sizes"}  # sizes from configs: no LeRobot code runs
-    missing = [js.stem for js in sorted(results.glob("*.json"))
+    files = sorted([*(root / "benchmarks" / "results").glob("*.json"),
+                    *(root / "experiments" / "results").glob("*.json")])
+    assert any(js.parent.parent.name == "experiments" for js in files)  # the studies' results are checked too
+    missing = [js.stem for js in files
                if js.stem not in no_lerobot and report.lerobot_version(json.loads(js.read_text())) is None]
     assert not missing, f"results without a LeRobot version in their machine record: {missing}"
+
+
+def test_every_generated_block_is_what_its_writer_writes_from_the_stored_results(tmp_path):
+    """docs/findings.md's five study blocks equal their studies' `readme_summary` of experiments/results/, and
+    docs/benchmarks.md's BACKBONES block equals report.py's copy of results/backbone_latency.md: a block edited by
+    hand, or a writer changed without regenerating, fails here. In-test mutation: one changed number is seen."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import findings
+
+    assert findings.stale(ROOT / "docs" / "findings.md") == []
+    edited = tmp_path / "findings.md"
+    edited.write_text((ROOT / "docs" / "findings.md").read_text().replace("172/240", "173/240", 1))
+    assert findings.stale(edited) == ["<!-- MULTIMODAL-FAUCET:BEGIN"]
+    doc = tmp_path / "docs" / "benchmarks.md"  # the same place relative to the results, for the source line
+    doc.parent.mkdir()
+    doc.write_text((ROOT / "docs" / "benchmarks.md").read_text())
+    results = tmp_path / "benchmarks" / "results"
+    results.mkdir(parents=True)
+    for name in ("backbone_latency.md", "backbone_latency.json"):
+        (results / name).write_text((ROOT / "benchmarks" / "results" / name).read_text())
+    assert report.update_backbones(doc, results) == (ROOT / "docs" / "benchmarks.md").read_text()
