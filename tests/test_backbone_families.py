@@ -42,6 +42,14 @@ MUTATION_MARGIN = 100  # a mutated cached path must miss the reference by >= thi
 SHARP_QK, SHARP_VO, SHARP_HEAD = 10.0, 8.0, 20.0  # as tests/test_modeling.py: scores far from uniform
 
 
+def fast_on(*fast: str, families: tuple[str, ...] = FAMILIES) -> list:
+    """`families` as parameters, those not in `fast` in the heavy tier (`slow`). For the in-process training and
+    drafting tests, whose path is the same on every family but costs 10-35 s per 151k-vocabulary family (Qwen2.5-VL,
+    InternVL) on 2 cores; the contract tests (cached verify, AR decoding), the codec and the prompt framing run on
+    every family in the fast tier."""
+    return [f if f in fast else pytest.param(f, marks=pytest.mark.slow) for f in families]
+
+
 @pytest.fixture(scope="session")
 def qwen_tokenizer_json(request, tmp_path_factory):
     from lerobot_policy_advla.testing.qwen2 import ranks_file, tokenizer_json
@@ -273,7 +281,7 @@ def test_cached_ar_decoding_equals_the_familys_own_greedy_decoding(family, sharp
         model.config.max_action_tokens = old
 
 
-@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("family", fast_on("paligemma"))
 def test_one_training_step_with_both_losses_then_draft_verify_and_reload_bit_exact(family, family_dirs, tmp_path):
     torch.manual_seed(0)
     cfg = _config(family_dirs[family], family)
@@ -380,7 +388,7 @@ def test_unknown_family_is_refused_with_the_supported_list(tmp_path):
     assert "Expected one of" in msg and "Qwen/Qwen2.5-VL-3B-Instruct" in msg
 
 
-@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("family", fast_on("paligemma"))
 def test_masked_drafter_trains_and_drafts_on_the_family(family, family_dirs):
     """drafter=both: the masked block's positions continue after the prefix (M-RoPE: on all three axes) and, for a
     prefix-LM, image + prompt stay bidirectional in the joint 4-D mask; both drafters' drafts are verified."""
@@ -399,7 +407,7 @@ def test_masked_drafter_trains_and_drafts_on_the_family(family, family_dirs):
     assert set(policy.last_diagnostics["chosen_drafter"]) <= {"flow", "masked"}
 
 
-@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("family", fast_on("qwen2_5_vl", "paligemma"))  # M-RoPE and the prefix-LM mask
 @torch.no_grad()
 def test_masked_block_sees_the_same_context_in_training_and_over_the_cache(family, family_dirs):
     """The all-[MASK] block's head logits in the joint training forward ([prefix][text][block], 4-D mask) equal
@@ -525,7 +533,7 @@ def _checkpointed_layers(bb):
     return [bb.text_model.layers[0], vision]
 
 
-@pytest.mark.parametrize("family", GC_FAMILIES)
+@pytest.mark.parametrize("family", fast_on("tiny", "paligemma", families=GC_FAMILIES))
 def test_gradient_checkpointing_recomputes_layers_and_keeps_the_gradients(family, family_dirs):
     """--policy.gradient_checkpointing=true: each text and vision layer runs its forward twice per step (the
     recompute in backward) instead of once, and every gradient equals the stored-activation run's (the model
@@ -636,7 +644,7 @@ def test_lerobot_train_lora_adapts_exactly_the_familys_targets_and_the_expert(fa
     assert len(changed & experts) > len(experts) // 2  # the expert trains fully
 
 
-@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("family", fast_on("qwen2_5_vl", "paligemma"))
 def test_expert_context_layers_trains_and_drafts_on_the_family(family, family_dirs):
     """`expert_context=layers` on each family's adapter: `run_lm_layers` gives one state per decoder layer (the
     last one the final-normed hidden), every block's projection gets a gradient, drafting and verify run."""
