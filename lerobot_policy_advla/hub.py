@@ -144,16 +144,16 @@ def policy_cli_overrides(config: ADVLAConfig) -> list[str]:
     return [f"--policy.{k}={_cli_value(v)}" for k, v in _diff(config, ADVLAConfig()) if k.split(".")[0] not in skip]
 
 
-def _diff(ours: Any, default: Any, prefix: str = ""):
-    """(dotted name, encoded value) of the dataclass fields of `ours` that differ from `default` (may be None)."""
+def _diff(obj: Any, default: Any, prefix: str = ""):
+    """(dotted name, encoded value) of the dataclass fields of `obj` that differ from `default` (may be None)."""
     import dataclasses
 
     import draccus
 
-    for f in dataclasses.fields(ours):
+    for f in dataclasses.fields(obj):
         if not f.init:
             continue
-        value = getattr(ours, f.name)
+        value = getattr(obj, f.name)
         base = getattr(default, f.name) if default is not None else _MISSING
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             yield from _diff(value, base if dataclasses.is_dataclass(base) else None, f"{prefix}{f.name}.")

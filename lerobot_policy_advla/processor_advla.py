@@ -233,7 +233,7 @@ class ADVLATokenizerProcessorStep(ProcessorStep):
         return self._framing
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
-        from .modeling_advla import pad_sequences
+        from .scoring import pad_sequences
 
         transition = transition.copy()
         comp = transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}

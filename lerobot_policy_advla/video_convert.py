@@ -4,7 +4,7 @@
 
 LeRobot has the conversion (`lerobot-edit-dataset --operation.type convert_image_to_video`, i.e.
 `lerobot.datasets.dataset_tools.convert_image_to_video_dataset`, which this calls with its default encoder:
-AV1, g=2, crf 30, yuv420p), but it drops the cameras' entries from `meta/stats.json` (0.6.1 and 0.7.1 alike),
+AV1, g=2, crf 30, yuv420p), but it drops the cameras' entries from `meta/stats.json`,
 and `lerobot-train` then fails in `make_dataset` with ``KeyError: 'observation.image'`` (it writes ImageNet stats into those entries,
 `--dataset.use_imagenet_stats`, on by default). This copies the cameras' stats back from the source (they
 describe the same frames before encoding, which is also how LeRobot's recorder computes the stats of a video

@@ -1,4 +1,4 @@
-"""The demo's report: `report.json` (everything measured), `report.md` (for people) and `report.png` (the plot)."""
+"""The demo's report: `report.json` (every number the run produced), `report.md` (for people) and `report.png` (the plot)."""
 
 from __future__ import annotations
 

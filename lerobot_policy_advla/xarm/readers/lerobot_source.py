@@ -1,6 +1,6 @@
 """Reader for existing LeRobot datasets (v3.0) through a `DatasetMapping`.
 
-LeRobot 0.7.1 (like 0.6.1) reads codebase v3.0 only. Older datasets are refused with the exact commands that
+LeRobot 0.7 reads codebase v3.0 only. Older datasets are refused with the exact commands that
 convert them (`version_error`); nothing is converted behind the user's back, since the v2.0 -> v2.1
 step needs another lerobot version and pushes to the Hub.
 """
