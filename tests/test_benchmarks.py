@@ -125,6 +125,7 @@ def test_latency_smoke(smolvlm_tokenizer_json, tmp_path):
     assert "| adv M=8 |" in stem.with_suffix(".md").read_text()
 
 
+@pytest.mark.slow  # ~16 s: a fresh interpreter; the benchmarks' memory machinery, not a product path
 def test_cpu_memory_probe_sees_a_calls_transient_tensors():
     """In a probe process (glibc mmap threshold fixed at 4 KiB) the sampled resident set sees the ~1 MB a call
     holds at its peak (three 320 KB activations alive at a time, 200 times over), even after warm-up calls."""
