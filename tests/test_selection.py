@@ -12,7 +12,8 @@ from helpers import ACTION_DIM, raw_batch, tiny_config
 
 from lerobot_policy_advla import ADVLAPolicy, make_advla_pre_post_processors
 from lerobot_policy_advla.configuration_advla import Selection
-from lerobot_policy_advla.selection import RULES, Candidates, Choice, SelectionRule, register, rule_for, take
+from lerobot_policy_advla.selection import (RULES, Acceptance, Candidates, Choice, SelectionRule, register, rule_for,
+                                            take)
 
 # the smallest valid config of each built-in rule: a rule without an entry here fails `test_every_rule_...`
 VALID = {
@@ -151,3 +152,32 @@ def test_a_rule_registered_in_a_test_alone_is_selectable_validated_and_served(la
     assert policy.serving_refusals()["chunk"] == "test_last reads the tail; serve it with RTC."
     with pytest.raises(ValueError, match="new, non-empty `name`"):
         register(_Last)  # a name is registered once
+
+
+class _SecondOfFirst(_Last):
+    """A throwaway rule whose adaptive test accepts sample 0's first drafts (running their second) and not sample 1's."""
+
+    name = "test_second_of_first"
+
+    def adaptive_test(self, config, tail):
+        return lambda first: Acceptance(torch.tensor([True, False]), torch.tensor([1, 1]), None)
+
+
+@pytest.fixture
+def second_rule():
+    register(_SecondOfFirst)
+    yield RULES["test_second_of_first"]
+    del RULES["test_second_of_first"]
+
+
+def test_adaptive_m_runs_the_rules_own_acceptance_test(second_rule):
+    """One adaptive-M routine for every rule: the accepted sample runs the draft the rule's test names among the
+    first m0 (not the first draft), the other drafts all M and gets the rule's pick among them."""
+    cfg = tiny_config(selection="test_second_of_first", num_drafts=4, adaptive_drafts=2)
+    policy = ADVLAPolicy(cfg).eval()
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(2, cfg.chunk_size, seed=1))
+    out = policy.model.sample_actions(*policy.prepare_inputs(batch))
+    assert out.agreed.tolist() == [True, False] and out.num_drafted.tolist() == [2, 4]
+    assert out.chosen.tolist() == [1, 3] and out.drafts.shape[1] == 4
+    assert torch.equal(out.actions[0], out.drafts[0, 1]) and torch.equal(out.actions[1], out.drafts[1, 3])
