@@ -9,7 +9,9 @@ descriptor, `descriptor_features`, then `env_to_policy_features`), optionally un
 Each CLI run is one episode of a few steps, checked through `eval_info.json` and the episode video it writes
 (frames = steps). Episodes are capped either by the env's own `--env.episode_length` (PushT, ALOHA, LIBERO) or
 by lerobot-eval's `--eval.max_episode_steps` (MetaWorld has no length option: its envs allow 500 steps).
-LIBERO runs when hf-libero and its asset wheels are installed (`slow`). Everything runs offline (and with
+The fast tier runs one lerobot-eval episode (PushT, adv, --rename_map) and the CLI's loading in process; the
+other CLI runs (mode switch, refused action width, ALOHA, MetaWorld) are in the heavy tier (`slow`); LIBERO runs
+when hf-libero and its asset wheels are installed (`slow`). Everything runs offline (and with
 OMP_NUM_THREADS=1, from conftest.py: on a shared 2-core machine two spin-waiting threads make each policy call
 ~3x slower).
 """
@@ -210,6 +212,7 @@ def logged_policy_config(log: str) -> str:
 # ---- PushT -------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # heavy tier (~20 s): lerobot-eval runs fast below; the mode switch is fast in process below
 def test_pusht_inference_mode_is_switched_at_eval_time(tmp_path, ckpts):
     """Same checkpoint (saved with inference_mode=adv), another mode from the CLI; the saved default_task stays in
     the config. (`ar` and the other knobs are checked in-process below, on the same path.)"""
@@ -237,6 +240,7 @@ def test_pusht_rename_map_and_adv_overrides_under_the_eval_step_cap(tmp_path, ck
     print(f"pusht adv M=2: eval_s={overall['eval_s']:.2f} for {PUSHT_STEPS} steps")
 
 
+@pytest.mark.slow  # heavy tier (~20 s): the same admission check and message are fast in process below
 def test_action_width_mismatch_fails_before_loading_weights(tmp_path, ckpts):
     """lerobot-eval admits a checkpoint on the sim's descriptor before building the policy (`validate_checkpoint`):
     a 7-D checkpoint on PushT's 2-D action is refused with the two widths, not by a state-dict size mismatch."""
@@ -360,6 +364,11 @@ def test_feature_mismatches_fail_with_clear_messages(ckpts, pusht_described, pus
     with pytest.raises(ValueError, match=r"(?s)Missing features: \['observation.images.front'\].*--rename_map"):
         load_like_lerobot_eval(ckpts["front"], pusht_described, admit=False)
 
+    # a 7-D action on PushT's 2-D action: refused on the two widths before the policy is built (as
+    # test_action_width_mismatch_fails_before_loading_weights sees it through the CLI, heavy tier)
+    with pytest.raises(ValueError, match=r"(?s)the checkpoint predicts \(7,\).*the simulator expects \(2,\)"):
+        load_like_lerobot_eval(ckpts["action7"], pusht_described)
+
     # a 4-D state on PushT's 2-D state
     with pytest.raises(ValueError, match=r"shape mismatch for observation.state: expected \(4,\), got \(2,\)"):
         load_like_lerobot_eval(ckpts["state4"], pusht_described)
@@ -383,6 +392,7 @@ def test_feature_mismatches_fail_with_clear_messages(ckpts, pusht_described, pus
 # ---- ALOHA -------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # heavy tier (~22 s: gym-aloha renders 3 cameras at 480x640 a step); lerobot-eval is fast on PushT
 def test_aloha_short_episode(tmp_path):
     from lerobot.envs.configs import AlohaEnvConfig
 
@@ -402,7 +412,7 @@ def test_aloha_short_episode(tmp_path):
 MW_STEPS = 20
 
 
-@pytest.mark.slow  # heavy tier (37 s under load on 0.6.1); lerobot-eval is in the fast suite through PushT and ALOHA
+@pytest.mark.slow  # heavy tier (37 s under load on 0.6.1); lerobot-eval is in the fast suite through PushT
 def test_metaworld_episode_ends_at_the_eval_step_cap(tmp_path):
     """push-v3 through LeRobot's own `--env.type=metaworld`, which allows 500 steps an episode: an untrained policy
     cannot push the puck in MW_STEPS steps, so the episode's video must have exactly MW_STEPS frames

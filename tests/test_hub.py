@@ -330,6 +330,7 @@ def test_other_policies_get_lerobots_card_unchanged(monkeypatch):
     assert "ADVLA" not in str(original(config))
 
 
+@pytest.mark.slow  # heavy tier (~21 s): the pushed folder loads fast below; lerobot-eval is fast in test_eval_cli.py
 def test_pushed_folder_loads_back_with_policy_path_in_lerobot_eval(pushed, tmp_path):
     """The repo layout (merged uploads) is what `--policy.path=<user>/<name>` resolves to; run it on PushT."""
     out = tmp_path / "eval"

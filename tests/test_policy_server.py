@@ -361,6 +361,8 @@ def test_lerobot_policy_server_serves_advla_chunks_to_a_remote_rollout(served):
     check_policy_actions(actions)
 
 
+@pytest.mark.slow  # heavy tier (a second remote rollout, ~24 s): rtc_guided serving is fast in process above
+# (test_policy_runner_serves_each_declared_mode), and RTC guidance through lerobot-rollout in test_rollout_cli.py
 def test_lerobot_policy_server_guides_advla_drafts_in_rtc_mode(served):
     actions, log = remote_rollout(served["server"].port, served["tmp"], "rtc_guided")
     assert "mode=rtc_guided" in log, log[-3000:]

@@ -1,6 +1,11 @@
 """Deployment end to end on a simulated arm: lerobot-record -> lerobot-train -> lerobot-rollout (sync, RTC,
 episodic recording) -> lerobot-train on the rollout's own dataset. Plus RTC guidance of the drafts, in process.
 
+The fast tier rolls out the session checkpoint (conftest.py `tiny_checkpoint`: its dataset has the arm's cameras,
+state and action widths): RTC, and the episodic sync rollout with the dataset it records. Recording with the
+teleoperator, training on that recording and fine-tuning on the rollout's dataset are in the heavy tier (`slow`):
+lerobot-train itself is in the fast tier through the session checkpoint and test_train_cli.py.
+
 Every CLI is LeRobot's own console script run as a subprocess; the robot and the teleoperator are
 `lerobot_policy_advla.testing` (`advla_sim_arm`, `advla_sim_leader`), made visible to each CLI with
 `--robot.discover_packages_path=lerobot_policy_advla.testing`. Nothing is mocked. The arm logs every action it
@@ -149,6 +154,13 @@ def checkpoint(teleop_dataset, tmp_path_factory):
     return {"path": out / "checkpoints" / "000002" / "pretrained_model", "log": proc.stdout + proc.stderr}
 
 
+@pytest.fixture(scope="module")
+def session_checkpoint(tiny_checkpoint):
+    """The session's lerobot-train checkpoint, in this module's `checkpoint` layout."""
+    return {"path": tiny_checkpoint["ckpt"], "log": tiny_checkpoint["log"]}
+
+
+@pytest.mark.slow  # heavy tier (lerobot-record, ~25 s): the fast episodic rollout below checks a recorded dataset
 def test_lerobot_record_with_the_sim_teleop_records_its_trajectory(teleop_dataset):
     ds = load_dataset("local/sim_teleop", teleop_dataset["root"])
     cols = check_sim_dataset(ds, fps=RECORD_FPS, episodes=2, max_frames=int(RECORD_FPS * RECORD_EPISODE_S))
@@ -158,6 +170,7 @@ def test_lerobot_record_with_the_sim_teleop_records_its_trajectory(teleop_datase
     np.testing.assert_allclose(actions, 0.8 * np.sin(2 * math.pi * n / 40 + 0.9 * k), atol=1e-6)
 
 
+@pytest.mark.slow  # heavy tier (lerobot-record + lerobot-train, ~45 s); lerobot-train is fast in test_train_cli.py
 def test_advla_trains_unchanged_on_the_lerobot_record_dataset(checkpoint):
     losses = train_losses(checkpoint["log"])
     assert len(losses) == 2 and all(math.isfinite(x) for x in losses), checkpoint["log"][-2000:]
@@ -190,10 +203,10 @@ def check_executed(actions: list[dict], *, min_count: int, max_count: int) -> np
     return a
 
 
-def test_rtc_rollout_guides_the_drafts(checkpoint, tmp_path):
+def test_rtc_rollout_guides_the_drafts(session_checkpoint, tmp_path):
     duration = 3
     actions, log = rollout(
-        checkpoint, tmp_path, "--inference.type=rtc", "--inference.rtc.execution_horizon=4",
+        session_checkpoint, tmp_path, "--inference.type=rtc", "--inference.rtc.execution_horizon=4",
         "--inference.queue_threshold=4", f"--duration={duration}",
     )
     assert "RTC inference error" not in log and "Fatal error in RTC thread" not in log, log[-3000:]
@@ -232,11 +245,11 @@ def test_rtc_rollout_of_a_both_checkpoint_with_fused_selection(both_checkpoint, 
 
 
 @pytest.fixture(scope="module")
-def rollout_dataset(checkpoint, tmp_path_factory):
+def rollout_dataset(session_checkpoint, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("rollout_rec")
     root = tmp / "rollout_test"
     actions, log = rollout(
-        checkpoint, tmp, "--inference.type=sync", "--strategy.type=episodic",
+        session_checkpoint, tmp, "--inference.type=sync", "--strategy.type=episodic",
         "--strategy.reset_to_initial_position=false", "--dataset.repo_id=local/rollout_test",
         f"--dataset.root={root}", f"--dataset.single_task={TASK}", "--dataset.num_episodes=2",
         "--dataset.episode_time_s=1.5", "--dataset.reset_time_s=0", f"--dataset.fps={ROLLOUT_FPS}",
@@ -258,10 +271,11 @@ def test_episodic_rollout_records_the_policy_actions(rollout_dataset):
     check_executed(rollout_dataset["actions"], min_count=len(recorded), max_count=len(recorded))
 
 
-def test_advla_fine_tunes_on_its_own_rollout_dataset(rollout_dataset, checkpoint):
+@pytest.mark.slow  # heavy tier (~20 s): a lerobot-train fine-tune from a checkpoint is fast in test_train_cli.py
+def test_advla_fine_tunes_on_its_own_rollout_dataset(rollout_dataset, session_checkpoint):
     out = rollout_dataset["tmp"] / "finetune"
     proc = run_cli(train_args("local/rollout_test", rollout_dataset["root"], out,
-                              [f"--policy.path={checkpoint['path']}"]), cwd=rollout_dataset["tmp"])
+                              [f"--policy.path={session_checkpoint['path']}"]), cwd=rollout_dataset["tmp"])
     losses = train_losses(proc.stdout + proc.stderr)
     assert len(losses) == 2 and all(math.isfinite(x) for x in losses)
     assert (out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()

@@ -156,10 +156,17 @@ print('OK', type(pre).__name__, len(pre.steps))
     assert proc.stdout.startswith("OK")
 
 
-def test_unknown_backbone_family_and_bad_cli_value_are_rejected(tmp_path, trained):
-    proc = subprocess.run(
-        train_args(trained["dataset"], tmp_path / "bad", 1, extra=["--policy.inference_mode=beam"]),
-        capture_output=True, text=True, timeout=300, cwd=tmp_path,
-    )
-    assert proc.returncode != 0
-    assert "inference_mode" in proc.stderr + proc.stdout and "beam" in proc.stderr + proc.stdout
+def test_unknown_backbone_family_and_bad_cli_value_are_rejected(tmp_path, trained, capsys):
+    """The session recipe's lerobot-train arguments with `--policy.inference_mode=beam`, through LeRobot's own
+    parser in process (what `lerobot-train` runs first; the plugin's discovery by a fresh lerobot interpreter is
+    test_plugin_is_discovered_in_a_fresh_interpreter): refused, naming the field and the value."""
+    from lerobot.configs.train import TrainPipelineConfig
+
+    (tmp_path / "empty.json").write_text("{}")
+    args = train_args(trained["dataset"], tmp_path / "bad", 1, extra=["--policy.inference_mode=beam"])[1:]
+    with pytest.raises(SystemExit):  # draccus checks the Literal, argparse-style
+        TrainPipelineConfig.from_pretrained(str(tmp_path / "empty.json"), cli_args=args)
+    err = capsys.readouterr().err
+    assert "--policy.inference_mode: invalid choice: 'beam'" in err, err[-2000:]
+    good = TrainPipelineConfig.from_pretrained(str(tmp_path / "empty.json"), cli_args=args[:-1])
+    assert good.policy.type == "advla" and good.policy.inference_mode == "adv"  # the same line without it parses
