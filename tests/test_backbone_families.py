@@ -313,11 +313,12 @@ def test_one_training_step_with_both_losses_then_draft_verify_and_reload_bit_exa
 
 
 @pytest.mark.parametrize("family", FAMILIES)
-def test_codec_texts_round_trip_through_the_family_tokenizer(family, family_dirs):
+def test_codec_texts_round_trip_through_the_family_tokenizer(family, sharp):
     """Every codec text encodes/decodes exactly, digits are one token each (Qwen2, Gemma), and the grammar
-    vocabulary for AR decoding and grammar-restricted scoring covers every token of those texts."""
-    cfg = _config(family_dirs[family], family)
-    policy = ADVLAPolicy(cfg)
+    vocabulary for AR decoding and grammar-restricted scoring covers every token of those texts. (The module's
+    policy of the family: nothing here reads a weight.)"""
+    policy = sharp(family)[0]
+    cfg = policy.config
     model, tok = policy.model, policy.tokenizer
     g = torch.Generator().manual_seed(0)
     chunks = torch.cat([torch.rand(64, cfg.chunk_size, ACTION_DIM, generator=g) * 2 - 1,
@@ -336,9 +337,11 @@ def test_codec_texts_round_trip_through_the_family_tokenizer(family, family_dirs
 
 
 @pytest.mark.parametrize("family", FAMILIES)
-def test_prompt_framing_and_lora_targets(family, family_dirs):
-    cfg = _config(family_dirs[family], family)
-    policy = ADVLAPolicy(cfg)
+def test_prompt_framing_and_lora_targets(family, sharp):
+    """The prompt's tokens, the image-token count per camera and the LoRA targets (the module's policy of the
+    family: nothing here reads a weight value)."""
+    policy = sharp(family)[0]
+    cfg = policy.config
     bb = policy.model.backbone
     assert isinstance(bb, VLMBackbone) and bb.family == family
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)

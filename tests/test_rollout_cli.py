@@ -1,10 +1,11 @@
 """Deployment end to end on a simulated arm: lerobot-record -> lerobot-train -> lerobot-rollout (sync, RTC,
 episodic recording) -> lerobot-train on the rollout's own dataset. Plus RTC guidance of the drafts, in process.
 
-The fast tier rolls out the session checkpoint (conftest.py `tiny_checkpoint`: its dataset has the arm's cameras,
-state and action widths): RTC, and the episodic sync rollout with the dataset it records. Recording with the
-teleoperator, training on that recording and fine-tuning on the rollout's dataset are in the heavy tier (`slow`):
-lerobot-train itself is in the fast tier through the session checkpoint and test_train_cli.py.
+The rollouts drive the session checkpoint (conftest.py `tiny_checkpoint`: its dataset has the arm's cameras,
+state and action widths). The fast tier runs the RTC rollout and RTC guidance in process; recording with the
+teleoperator, training on that recording, the episodic sync rollout with the dataset it records and fine-tuning
+on it are in the heavy tier (`slow`): lerobot-train itself is fast through the session checkpoint and
+test_train_cli.py.
 
 Every CLI is LeRobot's own console script run as a subprocess; the robot and the teleoperator are
 `lerobot_policy_advla.testing` (`advla_sim_arm`, `advla_sim_leader`), made visible to each CLI with
@@ -258,6 +259,8 @@ def rollout_dataset(session_checkpoint, tmp_path_factory):
     return {"root": root, "actions": actions, "log": log, "tmp": tmp}
 
 
+@pytest.mark.slow  # heavy tier (~22 s): lerobot-rollout is fast above (RTC); the sync engine's policy call is
+# lerobot-eval's (select_action), fast in test_eval_cli.py
 def test_episodic_rollout_records_the_policy_actions(rollout_dataset):
     """The sync engine driving the arm (the episodic strategy runs it) and the dataset it records."""
     assert "SyncInferenceEngine initialized" in rollout_dataset["log"]

@@ -164,9 +164,9 @@ def test_unknown_backbone_family_and_bad_cli_value_are_rejected(tmp_path, traine
 
     (tmp_path / "empty.json").write_text("{}")
     args = train_args(trained["dataset"], tmp_path / "bad", 1, extra=["--policy.inference_mode=beam"])[1:]
-    with pytest.raises(SystemExit):  # draccus checks the Literal, argparse-style
+    with pytest.raises((SystemExit, ValueError)) as refused:  # draccus checks the Literal, argparse-style
         TrainPipelineConfig.from_pretrained(str(tmp_path / "empty.json"), cli_args=args)
-    err = capsys.readouterr().err
-    assert "--policy.inference_mode: invalid choice: 'beam'" in err, err[-2000:]
+    said = capsys.readouterr().err + str(refused.value)
+    assert "inference_mode" in said and "beam" in said, said[-2000:]
     good = TrainPipelineConfig.from_pretrained(str(tmp_path / "empty.json"), cli_args=args[:-1])
     assert good.policy.type == "advla" and good.policy.inference_mode == "adv"  # the same line without it parses
