@@ -1,4 +1,9 @@
-"""The masked-diffusion drafter (issue 11): bins, schedule, the 4-D training mask, cached decoding, I/O, CLI."""
+"""The masked-diffusion drafter: bins, schedule, re-masking, the 4-D training mask, cached decoding, I/O, CLI.
+
+The expert's zero-initialised layers get random weights (helpers.randomize_expert): the flow drafts and L_FM the
+tests compare would otherwise not depend on the VLM states at all. Mask and cache tests run on a sharpened
+backbone (`_sharpened`): near-uniform random-init attention hides a leak.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +14,8 @@ import re
 
 import pytest
 import torch
-from helpers import ACTION_DIM, raw_batch, run_cli, tiny_config, write_dataset
+from helpers import ACTION_DIM, randomize_expert, raw_batch, run_cli, tiny_config, write_dataset
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import ADVLAConfig, make_advla_pre_post_processors
 from lerobot_policy_advla import masked_diffusion as md
@@ -19,6 +23,7 @@ from lerobot_policy_advla import masked_diffusion as md
 HIDDEN_ATOL = 1e-5  # one 4-D-mask forward vs separately computed forwards (fp32, tiny backbone)
 SHARPEN = 8.0  # q_proj scale: random-init attention is near uniform, a leak would hide in it
 LEAK_MIN = 1e-3  # the smallest difference a leaking mask must make on the sharpened backbone
+REMASK = 0.5  # the re-masking threshold of the behavioural tests
 
 
 def _policy(**overrides):
@@ -27,6 +32,7 @@ def _policy(**overrides):
     torch.manual_seed(0)
     cfg = tiny_config(**{"drafter": "masked", "mdm_steps": 4, **overrides})
     policy = ADVLAPolicy(cfg).eval()
+    randomize_expert(policy.model.expert)
     pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
     return policy, pre
 
@@ -36,10 +42,6 @@ def masked_policy():
     policy, pre = _policy()
     batch = pre(raw_batch(2, policy.config.chunk_size, seed=1))
     return policy, batch
-
-
-def _inputs(policy, batch):
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
 
 
 # ---- pure math ----------------------------------------------------------------------------------------------
@@ -81,6 +83,35 @@ def test_greedy_round_commits_the_most_confident_positions():
                                          mask_id=2, temperature=0.0)
     assert torch.equal(committed, torch.tensor([[True, False, True, False]]))
     assert torch.equal(tokens, torch.tensor([[0, 2, 1, 2]]))
+
+
+def _probs_as_logits(rows):
+    return torch.tensor(rows).log()[None]  # (1, L, K): softmax gives back the rows
+
+
+def test_remasking_reopens_exactly_the_committed_tokens_below_the_threshold():
+    """Greedy round, K = 3 bins ([MASK] = 3), threshold 0.5, 4 positions committed after the round:
+
+        pos  before      p(its token)  candidate (p)   with re-masking
+        0    0 commit    0.9           0 (0.9)         kept: 0
+        1    0 commit    0.05          2 (0.9)         re-masked, competes, re-committed as 2
+        2    1 commit    0.3           0 (0.4)         re-masked, competes, loses its slot: [MASK]
+        3    [MASK]      -             1 (0.8)         committed: 1
+        4    [MASK]      -             2 (0.6)         committed: 2
+
+    Without re-masking (or with the comparison inverted) positions 0-3 are committed as [0, 0, 1, 1].
+    Injected once in `md.denoise_round`: the re-masking line removed -> this test fails (tokens [0, 0, 1, 1, 3]);
+    `current >= threshold` inverted to `<` -> fails the same way (the confident token 0 re-opens, 1 and 2 stay).
+    """
+    logits = _probs_as_logits([[0.9, 0.05, 0.05], [0.05, 0.05, 0.9], [0.4, 0.3, 0.3], [0.1, 0.8, 0.1],
+                               [0.2, 0.2, 0.6]])  # (1, 5, 3)
+    tokens = torch.tensor([[0, 0, 1, 3, 3]])
+    committed = torch.tensor([[True, True, True, False, False]])
+    args = dict(mask_id=3, temperature=0.0)
+    new, new_committed = md.denoise_round(logits, tokens, committed, 4, remask_threshold=0.5, **args)
+    assert new.tolist() == [[0, 2, 3, 1, 2]] and new_committed.tolist() == [[True, True, False, True, True]]
+    final, final_committed = md.denoise_round(logits, tokens, committed, 4, remask_threshold=None, **args)
+    assert final.tolist() == [[0, 0, 1, 1, 3]] and final_committed.tolist() == [[True, True, True, True, False]]
 
 
 def test_bins_round_trip_within_half_a_bin():
@@ -134,13 +165,18 @@ def _sharpened(model):
 @torch.no_grad()
 def test_4d_mask_forward_equals_separate_forwards(masked_policy):
     """[prefix][text][block] in one forward == today's prefix+text forward, and == the block over a causal prefix
-    cache with transformers' own bidirectional mask; a mask letting the block (or the text) see the other fails."""
+    cache with transformers' own bidirectional mask; a mask letting the block (or the text) see the other fails.
+
+    Injected once in `md.joint_allowed`, each fails this test (max hidden difference, atol 1e-5):
+    the block sees the text: 0.73; the text sees the block: 0.51; the prefix sees the block: 2.1;
+    the block causal in itself: 0.40.
+    """
     from transformers.masking_utils import create_bidirectional_mask
 
     policy, batch = masked_policy
     model = _sharpened(policy.model)
     bb = model.backbone
-    images, ids, mask = _inputs(policy, batch)
+    images, ids, mask = policy.prepare_inputs(batch)
     prefix_emb, prefix_mask = model.embed_prefix(images, ids, mask)  # (B, P, D)
     assert not prefix_mask.all(), "the test needs a left-padded prompt (pad keys must be masked)"
     B, P = prefix_mask.shape
@@ -156,7 +192,7 @@ def test_4d_mask_forward_equals_separate_forwards(masked_policy):
     pos = torch.cat([text_pos, block_pos], dim=1)
 
     def joint(allowed):
-        return bb.run_lm(embeds, model._attention_mask(allowed, embeds.dtype), pos)[0]
+        return bb.run_lm(embeds, model.block_attention_mask(allowed, embeds.dtype), pos)[0]
 
     allowed = md.joint_allowed(prefix_mask, act_mask, N)
     hidden = joint(allowed)  # (B, P+T+N, D)
@@ -184,7 +220,11 @@ def test_4d_mask_forward_equals_separate_forwards(masked_policy):
 
 
 def test_training_forward_flow_is_unchanged_and_masked_adds_loss_mdm(masked_policy):
-    """drafter=flow: one forward over P+T with a 2-D mask (today's); masked: same L_AR / L_FM plus L_MDM."""
+    """drafter=flow: one forward over P+T with a 2-D mask (today's); masked: same L_AR / L_FM plus L_MDM.
+
+    Injected once in `md.joint_allowed`: the text sees the block -> this test fails (a loss differs); the prefix
+    sees the block -> fails.
+    """
     from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 
     policy, batch = masked_policy
@@ -202,8 +242,8 @@ def test_training_forward_flow_is_unchanged_and_masked_adds_loss_mdm(masked_poli
     noise = torch.randn(2, policy.config.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(0))
     time = torch.tensor([0.3, 0.7])
     with torch.no_grad():
-        out_flow = flow.model.compute_loss(*_inputs(flow, batch), batch["action"], noise=noise, time=time)
-        out_masked = policy.model.compute_loss(*_inputs(policy, batch), batch["action"], noise=noise, time=time)
+        out_flow = flow.model.compute_loss(*flow.prepare_inputs(batch), batch["action"], noise=noise, time=time)
+        out_masked = policy.model.compute_loss(*policy.prepare_inputs(batch), batch["action"], noise=noise, time=time)
     assert set(out_flow) == {"loss_ar", "loss_fm", "ar_token_acc", "action_text_len"}
     P_plus_T = seen[0][0]
     assert seen == [(P_plus_T, 2)]  # no block appended, transformers builds the mask as before
@@ -234,7 +274,7 @@ def _uncached_masked_drafts(model, images, ids, mask, M, generator):
     committed = torch.zeros_like(tokens, dtype=torch.bool)
     for n_commit in md.committed_counts(N, c.mdm_steps):
         embeds = torch.cat([prefix_emb, head.embed(tokens)], 1)
-        hidden = model.backbone.run_lm(embeds, model._attention_mask(allowed, embeds.dtype), pos)[0]
+        hidden = model.backbone.run_lm(embeds, model.block_attention_mask(allowed, embeds.dtype), pos)[0]
         tokens, committed = md.denoise_round(head.logits(hidden[:, P:]), tokens, committed, n_commit,
                                              mask_id=head.mask_id, temperature=c.mdm_temperature,
                                              remask_threshold=c.mdm_remask, generator=generator)
@@ -242,22 +282,43 @@ def _uncached_masked_drafts(model, images, ids, mask, M, generator):
                                                                                         model.action_dim)
 
 
+def _masked(model, prefix, M, seed):
+    return model.masked_drafts(prefix, M, generator=torch.Generator().manual_seed(seed))[0]  # (B, M, H, A)
+
+
+@pytest.fixture(scope="module")
+def padded_batch(masked_policy):
+    """Prompts of very different lengths (39 and 125 tokens): the short one is left padded by 86."""
+    policy, _ = masked_policy
+    pre, _ = make_advla_pre_post_processors(policy.config, dataset_stats=None)
+    raw = raw_batch(2, policy.config.chunk_size, seed=1)
+    raw["task"] = ["go", "pick up the red cube, then press the blue button, then put the cube back on the shelf"]
+    return pre(raw)
+
+
 @torch.no_grad()
 @pytest.mark.parametrize("remask", [None, 0.3])
-def test_cached_multi_round_decoding_equals_uncached(masked_policy, remask):
-    policy, batch = masked_policy
-    model = policy.model
-    old = model.config.mdm_remask
-    model.config.mdm_remask = remask
-    try:
-        prefix = model.prefill(*_inputs(policy, batch))
-        before = [(k.clone(), v.clone()) for k, v, _ in prefix.cache]
-        cached = model.draft_masked(prefix, 3, generator=torch.Generator().manual_seed(4))
-        uncached = _uncached_masked_drafts(model, *_inputs(policy, batch), 3, torch.Generator().manual_seed(4))
-    finally:
-        model.config.mdm_remask = old
+def test_cached_multi_round_decoding_equals_uncached(masked_policy, padded_batch, remask):
+    """The T rounds over the prefix cache == full uncached forwards of [prefix][block] per round, bit for bit, on
+    the sharpened backbone with one prompt padded by 86 tokens (the block must never attend the padding).
+
+    Injected once in `md.cached_block_allowed` (the block attends every prefix key, padding included): this test
+    fails for both parameters: 39 (no re-masking) and 15 (re-masking 0.3) of the padded sample's 96 values
+    differ, the unpadded sample's none. (Unsharpened, with 4 pad tokens, the same leak changed no draft.)
+    """
+    policy, _ = masked_policy
+    model = _sharpened(policy.model)
+    model.config.mdm_remask = remask  # the copy's own config
+    inputs = policy.prepare_inputs(padded_batch)
+    real = inputs.prompt_mask.sum(1)
+    assert real.max() - real.min() >= 50, f"the test needs very different prompt lengths, got {real.tolist()}"
+    prefix = model.prefill(*inputs)
+    before = [(k.clone(), v.clone()) for k, v, _ in prefix.cache]
+    cached = _masked(model, prefix, 3, seed=4)
+    uncached = _uncached_masked_drafts(model, *inputs, 3, torch.Generator().manual_seed(4))
     assert cached.shape == (2, 3, model.horizon, ACTION_DIM)
-    assert torch.equal(cached, uncached)
+    differ = (cached != uncached).flatten(1).sum(1).tolist()  # per sample
+    assert differ == [0, 0], f"cached and uncached drafts differ in {differ} of {cached[0].numel()} values per sample"
     assert prefix.cache.get_seq_length() == prefix.pad_mask.shape[1]  # the block was never left in the cache
     for (k0, v0), (k1, v1, _) in zip(before, prefix.cache, strict=True):
         assert torch.equal(k0, k1) and torch.equal(v0, v1)
@@ -267,10 +328,8 @@ def test_cached_multi_round_decoding_equals_uncached(masked_policy, remask):
 def test_masked_drafts_are_deterministic_given_generator_and_differ_across_m(masked_policy):
     policy, batch = masked_policy
     model = policy.model
-    prefix = model.prefill(*_inputs(policy, batch))
-    a = model.draft_masked(prefix, 4, generator=torch.Generator().manual_seed(1))
-    b = model.draft_masked(prefix, 4, generator=torch.Generator().manual_seed(1))
-    c = model.draft_masked(prefix, 4, generator=torch.Generator().manual_seed(2))
+    prefix = model.prefill(*policy.prepare_inputs(batch))
+    a, b, c = _masked(model, prefix, 4, seed=1), _masked(model, prefix, 4, seed=1), _masked(model, prefix, 4, seed=2)
     assert torch.equal(a, b) and not torch.equal(a, c)
     assert not torch.equal(a[:, 0], a[:, 1])  # temperature 1: the M drafts differ
     step = md.bin_width(model.config.mdm_num_bins)
@@ -278,10 +337,34 @@ def test_masked_drafts_are_deterministic_given_generator_and_differ_across_m(mas
     old = model.config.mdm_temperature
     model.config.mdm_temperature = 0.0
     try:
-        greedy = model.draft_masked(prefix, 2, generator=torch.Generator().manual_seed(3))
+        greedy = _masked(model, prefix, 2, seed=3)
     finally:
         model.config.mdm_temperature = old
     assert torch.equal(greedy[:, 0], greedy[:, 1])
+
+
+@torch.no_grad()
+def test_remasking_changes_the_drafts(masked_policy):
+    """mdm_remask=REMASK on the tests' model, the same Gumbel noise: committed tokens the head no longer trusts
+    are re-opened and re-drawn, so the drafts differ from those without re-masking.
+
+    Injected once: `md.denoise_round` without its re-masking line -> this test fails (0 tokens differ);
+    `masked_drafts` not passing `mdm_remask` -> fails (0 differ); the comparison inverted -> fails (0 differ:
+    the untrained head gives every token p < REMASK, so the inverted rule re-opens none).
+    """
+    policy, batch = masked_policy
+    model = policy.model
+    prefix = model.prefill(*policy.prepare_inputs(batch))
+    old = model.config.mdm_remask
+    try:
+        model.config.mdm_remask = None
+        plain = _masked(model, prefix, 3, seed=4)
+        model.config.mdm_remask = REMASK
+        remasked = _masked(model, prefix, 3, seed=4)
+    finally:
+        model.config.mdm_remask = old
+    changed = (plain != remasked).sum().item()
+    assert changed > 0.1 * plain.numel(), f"re-masking changed {changed} of {plain.numel()} tokens"
 
 
 @torch.no_grad()
@@ -291,12 +374,12 @@ def test_both_pools_flow_and_masked_drafts_into_one_verification(masked_policy):
     noise = torch.randn(2, 4, cfg.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(5))
     cfg.drafter = "both"
     try:
-        out = model.sample_actions(*_inputs(policy, batch), num_drafts=4, noise=noise,
+        out = model.sample_actions(*policy.prepare_inputs(batch), num_drafts=4, noise=noise,
                                    generator=torch.Generator().manual_seed(6))
-        diag = policy._diagnostics(out)
+        diag = policy.diagnostics(out)
     finally:
         cfg.drafter = "masked"
-    prefix = model.prefill(*_inputs(policy, batch))
+    prefix = model.prefill(*policy.prepare_inputs(batch))
     torch.testing.assert_close(out.drafts[:, :2], model.draft(prefix, 2, noise=noise[:, :2]), atol=1e-5, rtol=0)
     assert out.scores.shape == (2, 4)
     torch.testing.assert_close(out.scores, model.verify(prefix, out.drafts), atol=1e-5, rtol=0)

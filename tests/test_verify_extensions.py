@@ -1,11 +1,14 @@
-"""Issue 13: multi-round verification (`verify_rounds`) and the learned verification head (`verify_head=value`).
+"""Multi-round verification (`verify_rounds`) and the learned verification head (`verify_head=value`).
 
-The expert gets random weights where it is zero-initialised (helpers.randomize_expert): an untrained expert returns
-its noise unchanged, so re-integration and draft quality would be untestable with it.
+Every zero-initialised layer a test reads an effect or a gradient through gets random weights first: the expert's
+(helpers.randomize_expert; an untrained expert returns its noise unchanged, so re-integration and draft quality
+would be untestable with it) and the head's last layer (`_randomize_head_out`; at init the head is the consensus
+prior alone, blind to the observation and passing no gradient to its context).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 
@@ -20,6 +23,10 @@ from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
 from lerobot_policy_advla.verifier import draft_errors, relative_error_loss
 
+SHARPEN = 8.0  # q_proj scale of `_sharpened`: random-init attention is near uniform
+SCORE_SPREAD_MIN = 0.01  # nats/token: the verifier must separate the drafts at least this much for the check to bite
+SCORE_REL_TOL = 1e-2  # re-verifying a draft in another batch moves its score by float rounding only
+
 
 def _policy(**overrides):
     torch.manual_seed(0)
@@ -31,8 +38,21 @@ def _policy(**overrides):
     return policy, batch
 
 
-def _inputs(policy, batch):
-    return policy._images(batch), batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+def _randomize_head_out(head, std=0.5, seed=0):
+    """The head's last layer (zero at init) gets random weights: the network's part of the score counts."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in (head.out[-1].weight, head.out[-1].bias):
+            p.copy_(torch.randn(p.shape, generator=g) * std)
+
+
+def _sharpened(model, scale=SHARPEN):
+    """A copy of the model whose backbone attention is peaked (q_proj * scale): random-init attention is near
+    uniform, so the prefix and the draft text would barely move the verifier's scores."""
+    sharp = copy.deepcopy(model)
+    for layer in sharp.backbone.text_model.layers:
+        layer.self_attn.q_proj.weight.data.mul_(scale)
+    return sharp
 
 
 def _count_calls(monkeypatch, obj, name):
@@ -55,6 +75,10 @@ def _velocity(x, t):  # a nonlinear, time-dependent field: Euler's path depends 
 
 
 def test_integrate_from_visits_the_last_steps_of_a_full_integration():
+    """Integrating k steps from t = k/n retraces the last k steps of an n-step integration.
+
+    Injected once in `fm.integrate_from` (time shifted by one step): this test fails, max diff 0.096 vs atol 1e-6.
+    """
     x1 = torch.randn(3, 5, 2, generator=torch.Generator().manual_seed(0))
     n, k = 8, 3
     x = x1
@@ -78,8 +102,9 @@ def test_zero_rounds_is_plain_draft_and_verify():
     model = policy.model
     M = policy.config.num_drafts
     noise = torch.randn(2, M, policy.config.chunk_size, ACTION_DIM, generator=torch.Generator().manual_seed(4))
-    out = model.sample_actions(*_inputs(policy, batch), noise=noise)
-    prefix = model.prefill(*_inputs(policy, batch))  # by hand: draft, verify, argmax
+    inputs = policy.prepare_inputs(batch)
+    out = model.sample_actions(*inputs, noise=noise)
+    prefix = model.prefill(*inputs)  # by hand: draft, verify, argmax
     drafts = model.draft(prefix, M, noise=noise)
     scores = model.verify(prefix, drafts)
     torch.testing.assert_close(out.scores, scores)
@@ -89,32 +114,41 @@ def test_zero_rounds_is_plain_draft_and_verify():
 
 @torch.no_grad()
 def test_rounds_keep_the_first_verification_run_one_pass_each_and_are_deterministic(monkeypatch):
+    """One prefill, 1 + R verify passes, round 0 kept, and the re-noising drawn from the caller's generator.
+
+    Injected once in `refine_rounds` (re-noising without `generator`): this test fails (the rerun differs).
+    """
     policy, batch = _policy(verify_rounds=2, verify_keep=2, renoise_time=0.5)
     model = policy.model
     M, H = policy.config.num_drafts, policy.config.chunk_size
     noise = torch.randn(2, M, H, ACTION_DIM, generator=torch.Generator().manual_seed(4))
     prefills = _count_calls(monkeypatch, model, "prefill")
     passes = _count_calls(monkeypatch, model, "verify")
-    out = model.sample_actions(*_inputs(policy, batch), noise=noise, generator=torch.Generator().manual_seed(7))
+    inputs = policy.prepare_inputs(batch)
+    out = model.sample_actions(*inputs, noise=noise, generator=torch.Generator().manual_seed(7))
     assert len(prefills) == 1 and len(passes) == 3 and out.verify_passes == 3  # 1 + R verify passes, one prefill
     assert out.drafts.shape[1] == 3 * M and out.scores.shape == (2, 3 * M)
-    plain = model.draft(model.prefill(*_inputs(policy, batch)), M, noise=noise)
+    plain = model.draft(model.prefill(*inputs), M, noise=noise)
     torch.testing.assert_close(out.drafts[:, :M], plain)  # round 0 is the plain drafts
     assert torch.equal(out.actions, out.drafts[torch.arange(2), out.scores.argmax(1)])  # best of every draft verified
-    again = model.sample_actions(*_inputs(policy, batch), noise=noise, generator=torch.Generator().manual_seed(7))
+    again = model.sample_actions(*inputs, noise=noise, generator=torch.Generator().manual_seed(7))
     assert torch.equal(again.actions, out.actions) and torch.equal(again.drafts, out.drafts)
-    other = model.sample_actions(*_inputs(policy, batch), noise=noise, generator=torch.Generator().manual_seed(8))
+    other = model.sample_actions(*inputs, noise=noise, generator=torch.Generator().manual_seed(8))
     assert not torch.equal(other.drafts[:, M:], out.drafts[:, M:])  # the re-noising comes from the generator
 
 
 @torch.no_grad()
 def test_each_round_refines_the_best_drafts_not_others():
     """The new drafts of round 1 descend from the `verify_keep` best of round 0: with little re-noising each one
-    is nearest to one of them. Mutation: refining the *worst* drafts instead must fail this check."""
+    is nearest to one of them. Mutation: refining the *worst* drafts instead must fail this check.
+
+    Injected once in `refine_rounds` (ascending sort: the worst kept): this test fails (parents [0, 2], [1, 2]
+    where the best are [3, 1], [0, 3]).
+    """
     policy, batch = _policy(verify_rounds=1, verify_keep=2, renoise_time=0.25, num_steps=4)
     model = policy.model
     M = policy.config.num_drafts
-    prefix = model.prefill(*_inputs(policy, batch))
+    prefix = model.prefill(*policy.prepare_inputs(batch))
     drafts = model.draft(prefix, M, noise=torch.randn(2, M, 8, ACTION_DIM, generator=torch.Generator().manual_seed(1)))
     scores, head = model.score_drafts(prefix, drafts)
 
@@ -125,9 +159,35 @@ def test_each_round_refines_the_best_drafts_not_others():
 
     best = scores.argsort(1, descending=True)[:, :2]
     nearest = parents_of_new(scores)
-    assert all(set(nearest[b].tolist()) == set(best[b].tolist()) for b in range(2))
+    assert all(set(nearest[b].tolist()) == set(best[b].tolist()) for b in range(2)), (nearest.tolist(), best.tolist())
     worst_first = parents_of_new(-scores)  # mutation: the same call ranking by the inverted score
     assert not all(set(worst_first[b].tolist()) <= set(best[b].tolist()) for b in range(2))
+
+
+@torch.no_grad()
+def test_each_rounds_scores_belong_to_its_own_drafts():
+    """The pool's scores are the verify pass of the pool's own drafts: re-verifying every returned draft in one
+    pass gives the reported scores, up to a tolerance far below their spread (the signal a mix-up would move).
+
+    On the sharpened backbone the verifier tells drafts apart (score spread ~ SCORE_SPREAD_MIN or more), and a
+    refined draft scores differently from the parent it was re-noised from.
+
+    Injected once in `refine_rounds` (each round scores its parents, not its refined drafts): this test fails,
+    the reported scores differ from `verify()` by 0.042 (tolerance 2e-4 = 1 % of the spread 0.021); passes at 0.
+    """
+    policy, batch = _policy(verify_rounds=2, verify_keep=2, renoise_time=0.5)
+    model = _sharpened(policy.model)
+    M = policy.config.num_drafts
+    prefix = model.prefill(*policy.prepare_inputs(batch))
+    drafts = model.draft(prefix, M, noise=torch.randn(2, M, 8, ACTION_DIM, generator=torch.Generator().manual_seed(1)))
+    scores, head = model.score_drafts(prefix, drafts)
+    pool, pool_scores, _ = model.refine_rounds(prefix, drafts, scores, head, generator=torch.Generator().manual_seed(2))
+    assert pool.shape[1] == 3 * M and torch.equal(pool_scores[:, :M], scores)
+    spread = (scores.amax(1) - scores.amin(1)).min()  # the first verification's smallest per-sample score range
+    assert spread > SCORE_SPREAD_MIN, f"the verifier barely separates the drafts (spread {spread:.4f})"
+    rescored = model.verify(prefix, pool)  # (B, 3M): every draft of every round, in one pass
+    err = (rescored - pool_scores).abs().max()
+    assert err <= SCORE_REL_TOL * spread, f"reported scores differ from verify() by {err:.2e} (spread {spread:.3f})"
 
 
 def test_round_settings_are_validated_with_the_field_name():
@@ -149,12 +209,13 @@ def test_round_settings_are_validated_with_the_field_name():
 def test_head_weight_zero_is_the_papers_score_and_the_mix_is_lm_plus_w_head():
     policy, batch = _policy(verify_head="value", verify_head_weight=0.0)
     model = policy.model
+    _randomize_head_out(model.verify_head)  # the network's part counts: a wrong context would change the score
     M = policy.config.num_drafts
-    prefix = model.prefill(*_inputs(policy, batch))
+    prefix = model.prefill(*policy.prepare_inputs(batch))
     drafts = model.draft(prefix, M, noise=torch.randn(2, M, 8, ACTION_DIM, generator=torch.Generator().manual_seed(3)))
     lm = model.verify(prefix, drafts)
     head = -model.verify_head(drafts, prefix.head_context)
-    assert head.std() > 1e-3  # the (random) head does score the drafts differently
+    assert head.std() > 1e-3  # the head does score the drafts differently
     scores, got_head = model.score_drafts(prefix, drafts)
     assert torch.equal(scores, lm) and torch.equal(got_head, head)
     model.config.verify_head_weight = 2.5
@@ -165,8 +226,9 @@ def test_head_weight_zero_is_the_papers_score_and_the_mix_is_lm_plus_w_head():
 def test_head_only_ranks_by_the_head_and_runs_no_verify_pass(monkeypatch):
     policy, batch = _policy(verify_head="value", verify_lm=False)
     model = policy.model
+    _randomize_head_out(model.verify_head)
     passes = _count_calls(monkeypatch, model, "verify")
-    out = model.sample_actions(*_inputs(policy, batch), generator=torch.Generator().manual_seed(0))
+    out = model.sample_actions(*policy.prepare_inputs(batch), generator=torch.Generator().manual_seed(0))
     assert passes == [] and out.verify_passes == 0
     assert torch.equal(out.scores, out.head_scores)
     assert torch.equal(out.chosen, out.head_scores.argmax(1))
@@ -174,17 +236,23 @@ def test_head_only_ranks_by_the_head_and_runs_no_verify_pass(monkeypatch):
 
 @torch.no_grad()
 def test_an_untrained_head_ranks_like_consensus_and_depends_on_the_observation_once_trained():
+    """At init the head is the consensus prior; with its last layer random it reads the prompt (swapped prompts).
+
+    Injected once in `DraftValueHead.encode_context` (the head reads 0 * f_c): this test fails, the swapped prompt
+    moves the prediction by 2.6e-6 (needs > 1e-3).
+    """
     from lerobot_policy_advla.verifier import consensus_scores
 
     policy, batch = _policy(verify_head="value")
     model = policy.model
-    prefix = model.prefill(*_inputs(policy, batch))
+    prefix = model.prefill(*policy.prepare_inputs(batch))
     drafts = model.draft(prefix, 4, noise=torch.randn(2, 4, 8, ACTION_DIM, generator=torch.Generator().manual_seed(3)))
     head = -model.verify_head(drafts, prefix.head_context)
     assert torch.equal(head.argsort(1), consensus_scores(drafts).argsort(1))  # the prior alone at init
     torch.nn.init.normal_(model.verify_head.out[-1].weight, std=1.0)  # as if trained: the network's part counts
-    other = model.prefill(*_inputs(policy, {**batch, OBS_LANGUAGE_TOKENS: batch[OBS_LANGUAGE_TOKENS].flip(0),
-                                            OBS_LANGUAGE_ATTENTION_MASK: batch[OBS_LANGUAGE_ATTENTION_MASK].flip(0)}))
+    flipped = {**batch, OBS_LANGUAGE_TOKENS: batch[OBS_LANGUAGE_TOKENS].flip(0),
+               OBS_LANGUAGE_ATTENTION_MASK: batch[OBS_LANGUAGE_ATTENTION_MASK].flip(0)}  # the prompts swapped
+    other = model.prefill(*policy.prepare_inputs(flipped))
     a = model.verify_head(drafts, prefix.head_context)
     b = model.verify_head(drafts, other.head_context)  # the same drafts under the other sample's prompt
     assert (a - b).abs().max() > 1e-3
@@ -228,10 +296,20 @@ def test_head_learns_to_rank_drafts_and_never_touches_the_other_weights():
 
 
 def test_joint_training_adds_l_head_without_changing_the_other_gradients():
+    """The head trains on detached inputs: every VLM and expert gradient is the same with or without it.
+
+    The head's last layer is randomized first: at init it is zero, so no gradient reaches f_c through the head
+    whether or not its input is detached, and the check would be blind to a missing `.detach()`.
+
+    Injected once in `DraftValueHead.encode_context` (no `.detach()`): this test fails, 41 of the 94 VLM and
+    expert gradients change (with the layer still zero, none did and the test passed).
+    """
     cfg = dict(chunk_size=8)
     grads = {}
     for head in ("none", "value"):
         policy, batch = _policy(verify_head=head, **cfg)
+        if head == "value":
+            _randomize_head_out(policy.model.verify_head)
         policy.train()
         noise = torch.randn(2, 8, ACTION_DIM, generator=torch.Generator().manual_seed(5))
         time = torch.tensor([0.3, 0.8])
@@ -241,8 +319,11 @@ def test_joint_training_adds_l_head_without_changing_the_other_gradients():
         if head == "value":
             assert loss.item() == pytest.approx(logs["loss_ar"] + logs["loss_fm"] + logs["loss_head"], rel=1e-5)
             assert all(k in grads[head] for k, _ in policy.model.verify_head.named_parameters(prefix="model.verify_head"))
+            # the path is live: L_head's gradient reaches the head's context projection (what reads f_c)
+            assert grads[head]["model.verify_head.ctx_proj.0.weight"].abs().max() > 1e-6
     shared = [k for k in grads["none"]]
-    assert shared and all(torch.allclose(grads["none"][k], grads["value"][k], rtol=1e-4, atol=1e-7) for k in shared)
+    changed = [k for k in shared if not torch.allclose(grads["none"][k], grads["value"][k], rtol=1e-4, atol=1e-7)]
+    assert shared and not changed, f"{len(changed)} of {len(shared)} gradients changed with the head: {changed[:4]}"
 
 
 def test_absurd_normalized_actions_are_refused_with_the_cause():
@@ -258,6 +339,11 @@ def test_absurd_normalized_actions_are_refused_with_the_cause():
 
 
 def test_head_checkpoint_round_trip_and_loading_across_head_settings(tmp_path, caplog):
+    """Save/load with a head, without one, across `verify_head` settings; any other missing key still raises.
+
+    Injected once in `ADVLAPolicy._load_as_safetensor` (every missing key forgiven, not only the head's): this
+    test fails (the checkpoint without `out_proj` loads: DID NOT RAISE).
+    """
     policy, batch = _policy(verify_head="value", verify_head_weight=0.5, verify_rounds=1)
     policy.save_pretrained(tmp_path / "head")
     loaded = ADVLAPolicy.from_pretrained(tmp_path / "head")
