@@ -230,11 +230,6 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
                 "drafts would ignore the previous chunk). Use --policy.verify_rounds=0 with --inference.type=rtc."
             )
 
-    # ---- names kept for tests/test_masked_drafter.py until it moves (/work/notes/api-changes.md) -----------------
-
-    def _attention_mask(self, allowed: Tensor, dtype: torch.dtype) -> Tensor:
-        return self.block_attention_mask(allowed, dtype)
-
 
 class ADVLAPolicy(PreTrainedPolicy):
     """LeRobot contract around ADVLAModel: input checks, action queue, diagnostics, and the chunk-serving
@@ -663,9 +658,6 @@ class ADVLAPolicy(PreTrainedPolicy):
         if out.verify_passes:
             d["verify_passes"] = out.verify_passes
         return d
-
-    def _diagnostics(self, out: ADVLAOutput) -> dict[str, float | list]:  # kept until test_masked_drafter moves
-        return self.diagnostics(out)
 
     # ---- PEFT hook (LeRobot's wrap_with_peft calls it; the Hub model card is hub.py's, from the config alone) --
 
