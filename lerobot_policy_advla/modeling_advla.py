@@ -206,18 +206,15 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
         rule = rule_for(c.selection)
         if rule.needs_confidence and confidence is None:
             raise ValueError(f"selection={rule.name!r} needs the drafts' confidence (draft_with_confidence).")
-        candidates = Candidates(drafts, confidence=confidence, tail=coherence_tail, generator=generator)
-        if not rule.verifies(coherence_tail):
-            choice = rule.pick(candidates, c)
-            return ADVLAOutput(actions=choice.actions, drafts=drafts, chosen=choice.index, coherence=choice.coherence,
-                               num_drafted=torch.full((drafts.shape[0],), drafts.shape[1], device=drafts.device))
-        scores, head = self.score_drafts(prefix, drafts)  # (B, M)
-        passes = int(c.verify_lm)
-        if c.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
-            drafts, scores, head = self.refine_rounds(prefix, drafts, scores, head, generator=generator)
-            passes *= 1 + c.verify_rounds
-        candidates.drafts, candidates.scores = drafts, scores
-        choice = rule.pick(candidates, c)
+        scores = head = None
+        passes = 0
+        if rule.verifies(coherence_tail):
+            scores, head = self.score_drafts(prefix, drafts)  # (B, M)
+            passes = int(c.verify_lm)
+            if c.verify_rounds:  # the pool of every draft verified: (B, M * (1 + R), H, A)
+                drafts, scores, head = self.refine_rounds(prefix, drafts, scores, head, generator=generator)
+                passes *= 1 + c.verify_rounds
+        choice = rule.pick(Candidates(drafts, scores, confidence, coherence_tail, generator), c)
         return ADVLAOutput(actions=choice.actions, drafts=drafts, scores=scores, chosen=choice.index,
                            margin=choice.margin, head_scores=head, verify_passes=passes, coherence=choice.coherence,
                            num_drafted=torch.full((drafts.shape[0],), drafts.shape[1], device=drafts.device))
