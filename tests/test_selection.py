@@ -181,3 +181,24 @@ def test_adaptive_m_runs_the_rules_own_acceptance_test(second_rule):
     assert out.agreed.tolist() == [True, False] and out.num_drafted.tolist() == [2, 4]
     assert out.chosen.tolist() == [1, 3] and out.drafts.shape[1] == 4
     assert torch.equal(out.actions[0], out.drafts[0, 1]) and torch.equal(out.actions[1], out.drafts[1, 3])
+
+
+def test_adaptive_agreement_includes_its_threshold():
+    """Adaptive M's tests accept at the threshold itself (`<=`): drafts at exactly the threshold's spread or
+    distance agree. Exact arithmetic (values of 0, 1 and 2 in float32: spreads and distances are exact on any CPU),
+    so this is the boundary test the golden cases cannot be (a threshold on a value there is a near-tie).
+    Fails with `<` in either test (injected: `draft_spread(first) < config.draft_agreement` and
+    `dist.min(1).values < config.coherence_threshold`)."""
+    first = torch.zeros(2, 2, 3, ACTION_DIM)
+    first[0, 1] = 1.0  # sample 0: drafts 0 and 1 apart everywhere, mean pairwise squared distance 1
+    first[1, 1] = 2.0  # sample 1: 2 apart, spread 4
+    flow = rule_for("argmin").adaptive_test(tiny_config(adaptive_drafts=2, draft_agreement=1.0), None)
+    assert flow(first).agree.tolist() == [True, False]
+
+    tail = torch.ones(2, 2, ACTION_DIM)  # sample 0's second draft continues it exactly; distances 1 and 0
+    tail[1] = 3.0  # sample 1: distances 9 and 1
+    coherent = rule_for("coherent").adaptive_test(
+        tiny_config(selection="coherent", adaptive_drafts=1, coherence_threshold=1.0), tail)
+    verdict = coherent(first)
+    assert verdict.agree.tolist() == [True, True] and verdict.index.tolist() == [1, 1]
+    assert verdict.coherence.tolist() == [0.0, 1.0]
