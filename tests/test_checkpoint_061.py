@@ -14,39 +14,48 @@ Fixture `tests/fixtures/ckpt_061/`, made by `tests/fixtures/make_ckpt_061.py` un
   written under the 0.6.1 key names, loaded through `ADVLAPolicy.from_pretrained` (strict) and must predict the
   stored chunk, drafts, scores and chosen index.
 
-Every comparison of a stored output is bit-for-bit (torch.equal / ==; NaN == NaN): on this CPU the 0.7.1 env
-(torch 2.15.0, transformers 5.22.2) reproduced every stored tensor of 0.6.1 (torch 2.11.0, transformers 5.5.4)
-exactly: max abs diff 0.0 for the chunk, postprocessed actions, drafts, scores, margin and confidence in all 7
-cases and all 4 families (measured when this test was written; signals: chunks up to 2.6, score spreads 1.4-4.2).
-No kernel difference showed, so there is no tolerance; should one appear, compare relative to the signal and say
-here what differed and by how much. The one non-exact check is `test_family_mutation_is_caught`'s baseline (one
-draft alone vs the same noise's draft batched with another: 1.9e-6 to 2.9e-6 here, SAME_DRAFT_TOL = 1e-4).
+Stored outputs are compared as `tests/tolerance.py` says, so that the test holds on any CPU: continuous tensors
+(chunks, postprocessed actions, drafts, scores, confidence) within 1e-5 of their per-sample signal, the score margin
+within 1e-5 of the scores it separates, the chosen draft exactly unless its stored margin is a near-tie (then the
+case is skipped, saying so; no stored case is one: `test_no_stored_choice_is_a_near_tie`), AR texts, validity,
+prompt tokens and masks exactly, diagnostics' floats within 1e-4; `ADVLA_BITWISE=1` compares bit for bit. On the
+AVX-512 CPU that ran 0.6.1 and 0.7.1 side by side every stored tensor was reproduced exactly; this CPU's kernels
+(AVX2) and `ATEN_CPU_CAPABILITY=default` move them by at most 1.2e-6 of the signal (chunks 1.2e-6, postprocessed
+actions 2.1e-6, drafts 1.1e-6, scores 8.5e-7, margins 3.8e-7 of their scores, confidence 2.1e-6; RTOL = 1e-5).
+The regenerated weights are compared by sha256 where torch's `randn` takes its vectorized path, by their sums
+otherwise (`test_family_weights_regenerate_identically` says how and why).
+The one other non-exact check is `test_family_mutation_is_caught`'s baseline (one draft alone vs the same noise's
+draft batched with another: 1.9e-6 to 2.9e-6 here, SAME_DRAFT_TOL = 1e-4).
 
 Key names: transformers 5.6 flattened SigLIP's tower, so PaliGemma's 0.6.1 keys `...vision_tower.vision_model.*`
 are `...vision_tower.*` under 5.22 (`RENAMES_061`). LeRobot 0.7.1's `PreTrainedPolicy.__init__` registers the
 load_state_dict pre-hook `rename_legacy_vision_model_keys` that maps them, so the old checkpoint loads strictly
 through the plugin's `_load_as_safetensor`; no other family's names changed.
 
-Mutations run when this test was written (each made the named tests fail, then was removed; a pytest plugin
-patched this module or the loaded policy):
+Mutations, rerun with the tolerances above (natively on AVX2 unless said; each made the named tests fail, then was
+removed; a pytest plugin patched this module, the generator or the loaded policy):
 - raw state + 1e-3: the rebuilt-batch, preprocessed-batch, 6 of 7 chunk tests (ar's greedy text stayed the same)
-  and the 4 family tests fail; + 0.05: all 7 chunk tests, the 4 family tests and the 4 mutation baselines fail;
+  and the 4 family tests fail (12 of 24); + 0.05: all 7 chunk tests, the 4 family tests and the 4 mutation
+  baselines too (17 of 24);
 - two rows of the tiny policy's `model.expert.out_proj.weight` swapped after loading: the weights test and the
   4 cases that run flow drafts (adv_flow, adv_both, adv_both_coherent, diffusion_flow) fail (adv_masked,
   diffusion_masked and ar do not use the expert);
-- two rows of its first text layer's q_proj swapped: the weights test and 6 cases fail (ar: greedy text unchanged;
-  the first differing field of each is off by 1.6e-4 .. 4.2e-4); lm_head rows of the tokens "3" and "4" swapped:
-  ar fails (and 3 adv cases);
+- two rows of its first text layer's q_proj swapped: the weights test and 6 cases fail (ar: greedy text
+  unchanged); lm_head rows of the tokens "3" and "4" swapped: ar and 3 adv cases fail (and the weights test);
 - one key (layer 0's mlp.up_proj) dropped from each family's file: `ADVLAPolicy.from_pretrained` raises "missing
-  keys" (all 8 family tests that load it fail); the tiny case is in test_061_weights_load_strictly;
-- GAIN 1.5 -> 1.5000001 in `regenerated_tensor`: the 4 checksum tests fail, and the 4 family tests miss by 2.6e-6
-  .. 4.2e-6 (so the exact comparison also catches changes far below any kernel tolerance);
+  keys" (the 8 family tests that load it fail); the tiny case is in test_061_weights_load_strictly;
+- GAIN 1.5 -> 1.5000001 in `regenerated_tensor`: the 4 weight tests fail, on the hashes natively and on the
+  median scale under `ATEN_CPU_CAPABILITY=default` (1.6e-7 against WEIGHT_SCALE_TOL 2e-8); the family prediction
+  tests no longer catch it (it moves the chunks by 2.6e-6 .. 4.2e-6 of signals ~3, inside RTOL), so the weight
+  test is what guards the rule;
 - `RENAMES_061` emptied: the PaliGemma family test fails, naming the vision_tower keys;
 - noise drafts reversed in `flow_noise`: the rebuilt-noise test fails;
-- two Qwen2 merges swapped in the rebuilt tokenizer.json: the vocab-hash check fails for qwen2_5_vl and internvl;
-- two rows of the first text layer's q_proj swapped per family: the full adv chunk moves by 1.7 .. 6.2 and the
-  scores by 0.8 .. 3.4 (chosen changes in 3 of 4 families); `test_family_mutation_is_caught` keeps a cheap form
-  of this (one diffusion draft moves by 0.13 .. 0.78) in the suite.
+- two Qwen2 merges swapped in the rebuilt tokenizer.json: the vocab-hash check fails for qwen2_5_vl and internvl
+  (their family and mutation tests, 4 of 24);
+- two rows of the first text layer's q_proj swapped per family after loading: the weight-equality check fails
+  (8 tests with the mutation tests); swapped only around the prediction, past that check: the 4 family tests fail
+  on the prediction itself (the choice changes in 3 of 4 families; internvl's chunk moves by 0.013 on a signal of
+  3.4). `test_family_mutation_is_caught` keeps a cheap form of this (one diffusion draft moves by 0.13 .. 0.78).
 """
 
 from __future__ import annotations
@@ -66,6 +75,9 @@ CKPT = FIXTURE / "pretrained_model"
 from fixtures.make_ckpt_061 import (  # noqa: E402
     CAMERAS, CASES, FAMILIES, MASKED_SEED, PLACEHOLDER, QWEN_VOCAB_FAMILIES, flow_noise, raw_batch,
     regenerated_tensor, tensor_record, vocab_hashes,
+)
+from tolerance import (  # noqa: E402
+    BITWISE, RTOL, TIE_RTOL, assert_close_to_signal, assert_decision, assert_json_close, sample_scale, skip_near_tie,
 )
 
 MODEL_FIELDS = ("drafts", "scores", "chosen", "margin", "confidence", "valid", "fallback", "coherence")
@@ -104,22 +116,25 @@ def _load_expected(path: Path) -> dict:
 
 
 def _assert_same(name: str, got, want) -> None:
-    """Bit-for-bit (see the module docstring): tensors by torch.equal (NaN == NaN), anything else by ==."""
+    """Tensors within RTOL of their per-sample signal (integer and bool ones exactly), floats likewise, anything else
+    by ==; dicts and lists element by element (see the module docstring and tests/tolerance.py)."""
     if isinstance(want, torch.Tensor):
-        assert isinstance(got, torch.Tensor) and got.shape == want.shape and got.dtype == want.dtype, \
-            f"{name}: {type(got)} {getattr(got, 'shape', None)} {getattr(got, 'dtype', None)} vs {want.shape} {want.dtype}"
-        same = torch.equal(got, want) or (want.is_floating_point() and torch.equal(got.isnan(), want.isnan())
-                                           and torch.equal(got.nan_to_num(0.0), want.nan_to_num(0.0)))
-        diff = (got.double() - want.double()).abs().nan_to_num(0.0).max().item() if want.numel() else 0.0
-        assert same, f"{name}: differs from 0.6.1 by max abs {diff:.3g} (signal {want.double().abs().max().item():.3g})"
-    elif isinstance(want, float) and math.isnan(want):
-        assert isinstance(got, float) and math.isnan(got), f"{name}: {got!r} vs NaN"
+        assert_close_to_signal(got, want, name)
+    elif isinstance(want, float):
+        assert isinstance(got, float), f"{name}: {got!r} vs {want!r}"
+        assert (math.isnan(want) and math.isnan(got)) or abs(got - want) <= RTOL * abs(want), \
+            f"{name}: {got!r} vs 0.6.1's {want!r}"
     elif isinstance(want, (list, tuple)):
         assert isinstance(got, (list, tuple)) and len(got) == len(want), f"{name}: {got!r} vs {want!r}"
         for i, (g, w) in enumerate(zip(got, want, strict=True)):
             _assert_same(f"{name}[{i}]", g, w)
     else:
         assert got == want, f"{name}: {got!r} vs 0.6.1's {want!r}"
+
+
+def _choice_signal(want: dict) -> torch.Tensor | None:
+    """(B,) what the stored margin separates: each sample's largest |verify score| (None: no verify pass)."""
+    return None if want.get("scores") is None else sample_scale(want["scores"]).flatten()
 
 
 def _batch_copy(batch: dict) -> dict:
@@ -152,17 +167,22 @@ def _predict(policy, pre, post, noise, generator_seed, **kwargs) -> dict:
 
 
 def _compare(prefix: str, got: dict, want: dict) -> None:
-    for key in ("chunk", "actions", *MODEL_FIELDS):  # a field 0.6.1 did not return must still be None
-        if key in want:
+    """The chosen draft first (a differing choice on a stored near-tie skips the case, saying so), then every
+    field: a field 0.6.1 did not return must still be None."""
+    signal = _choice_signal(want)
+    if want.get("chosen") is not None and want.get("margin") is not None and signal is not None:
+        skip_near_tie(lambda: assert_decision(got["chosen"], want["chosen"], f"{prefix}.chosen", want["margin"],
+                                              signal))
+    for key in ("chunk", "actions", *MODEL_FIELDS):
+        if key == "margin" and key in want and signal is not None:  # a difference of scores: relative to them
+            assert_close_to_signal(got[key], want[key], f"{prefix}.margin", scale=signal)
+        elif key in want:
             _assert_same(f"{prefix}.{key}", got[key], want[key])
         else:
             assert got.get(key) is None, f"{prefix}.{key}: 0.6.1 had none, got {got[key]!r}"
     if "texts" in want:
         _assert_same(f"{prefix}.texts", got["texts"], want["texts"])
-    assert set(got["diagnostics"]) == set(want["diagnostics"]), (prefix, sorted(got["diagnostics"]),
-                                                                 sorted(want["diagnostics"]))
-    for key, value in want["diagnostics"].items():
-        _assert_same(f"{prefix}.last_diagnostics[{key!r}]", got["diagnostics"][key], value)
+    assert_json_close(got["diagnostics"], want["diagnostics"], f"{prefix}.last_diagnostics")
 
 
 # ---- the 0.6.1 lerobot-train checkpoint ----------------------------------------------------------------------
@@ -226,7 +246,7 @@ def test_061_weights_load_strictly_and_unchanged(loaded, expected, tmp_path):
     assert set(state) == set(expected["state_dict"]), (sorted(set(state) - set(expected["state_dict"]))[:8],
                                                        sorted(set(expected["state_dict"]) - set(state))[:8])
     for key, rec in expected["state_dict"].items():
-        assert tensor_record(state[key]) == rec, key
+        assert_same_record(tensor_record(state[key]), rec, key)
     on_disk = load_file(str(CKPT / "model.safetensors"))
     assert all(torch.equal(state[k], v) for k, v in on_disk.items())
 
@@ -344,12 +364,53 @@ def family_policies(tmp_path_factory, request):
     return get
 
 
+def assert_same_record(got: dict, want: dict, key: str) -> None:
+    """`tensor_record`s of the same bytes: shape, dtype and sha256 equal; the float64 sum and sum of squares within
+    1e-12, since their reduction order follows torch's thread count (2 threads move a sum of squares by 5e-16)."""
+    assert (got["shape"], got["dtype"], got["sha256"]) == (want["shape"], want["dtype"], want["sha256"]), \
+        f"{key}: {got} vs 0.6.1's {want}"
+    scale = math.sqrt(math.prod(want["shape"]) * want["sumsq"])
+    assert abs(got["sumsq"] - want["sumsq"]) <= 1e-12 * want["sumsq"] and abs(got["sum"] - want["sum"]) <= \
+        1e-12 * scale, f"{key}: sums {got['sum']!r}, {got['sumsq']!r} vs 0.6.1's {want['sum']!r}, {want['sumsq']!r}"
+
+
+WEIGHT_RTOL = 1e-6  # one regenerated tensor's sum of squares (and sum, per sqrt(n * sumsq)) on another randn path
+WEIGHT_SCALE_TOL = 2e-8  # a family's median relative sum-of-squares deviation: a changed gain or std moves it
+VECTORIZED_RANDN = ("AVX2", "AVX512")  # CPU capabilities whose randn reproduced every 0.6.1 tensor's hash
+
+
 @pytest.mark.parametrize("family", FAMILIES)
 def test_family_weights_regenerate_identically(family):
-    """`regenerated_tensor` gives, under torch 2.15, the very tensors 0.6.1 saved (sha256 of the bytes; sums)."""
+    """`regenerated_tensor` gives, under torch 2.15, the very tensors 0.6.1 saved.
+
+    Bit for bit (sha256 of the bytes) where torch's CPU `randn` takes its vectorized path (`get_cpu_capability()`
+    AVX2 or AVX512: every tensor's hash matched on both). Under `ATEN_CPU_CAPABILITY=default` (and on CPUs without
+    that path, e.g. ARM, whose hashes have not been checked) `randn`'s log/sin/cos round otherwise: 411 of 416
+    tensors move by up to 1.1e-6 per element, each tensor's sum of squares by <= 6.1e-8 relative, and a family's
+    median deviation over its N-D tensors is <= 1.4e-9. There every tensor is compared within WEIGHT_RTOL and the
+    median within WEIGHT_SCALE_TOL: a constant of the rule changed by 1e-7 (GAIN 1.5 -> 1.5000001) moves that
+    median by 1.6e-7 and fails, as the hashes do on AVX2 / AVX-512."""
     records = json.loads((_family_dir(family) / "weights.json").read_text())
-    for key, tensor in _weights(family).items():
-        assert tensor_record(tensor) == records[key], key
+    got = {key: tensor_record(tensor) for key, tensor in _weights(family).items()}
+    if torch.backends.cpu.get_cpu_capability() in VECTORIZED_RANDN or BITWISE:
+        for key, rec in records.items():
+            assert_same_record(got[key], rec, key)
+        return
+    deviations = []
+    for key, rec in records.items():
+        g = got[key]
+        assert (g["shape"], g["dtype"]) == (rec["shape"], rec["dtype"]), key
+        n = math.prod(rec["shape"])
+        rel = (g["sumsq"] - rec["sumsq"]) / rec["sumsq"]
+        assert abs(rel) <= WEIGHT_RTOL, f"{key}: sum of squares {g['sumsq']!r} vs 0.6.1's {rec['sumsq']!r}"
+        assert abs(g["sum"] - rec["sum"]) <= WEIGHT_RTOL * math.sqrt(n * rec["sumsq"]), \
+            f"{key}: sum {g['sum']!r} vs 0.6.1's {rec['sum']!r}"
+        if len(rec["shape"]) > 1:
+            deviations.append(rel)
+    median = sorted(deviations)[len(deviations) // 2]
+    assert abs(median) <= WEIGHT_SCALE_TOL, (
+        f"{family}: the regenerated N-D weights' sums of squares are off by a median {median:.3g} (kernel rounding "
+        f"alone: <= 1.4e-9): the weight rule's scale changed")
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -406,3 +467,20 @@ def test_family_mutation_is_caught(family, family_policies):
     assert unmutated <= SAME_DRAFT_TOL, f"{family}: the diffusion draft misses 0.6.1's first draft by {unmutated:.3g}"
     assert mutated > 100 * SAME_DRAFT_TOL, \
         f"{family}: swapping two rows of {key} moved the draft by only {mutated:.3g}"
+
+
+def test_no_stored_choice_is_a_near_tie(expected):
+    """The near-tie skip covers other CPUs' rounding only: no stored choice (the tiny checkpoint's cases, each
+    family's adv chunk) has a margin within TIE_RTOL of its scores."""
+    stored = {f"tiny.{c}": expected["cases"][c] for c in CASES}
+    for family in FAMILIES:
+        stored[family] = _load_expected(_family_dir(family) / "expected.pt")
+    checked = 0
+    for name, want in stored.items():
+        signal = _choice_signal(want)
+        if want.get("margin") is None or signal is None:
+            continue
+        rel = want["margin"].double().abs() / signal.double()
+        assert bool((rel > TIE_RTOL).all()), f"{name}: stored margin {want['margin'].tolist()} is a near-tie"
+        checked += 1
+    assert checked >= 6, checked
