@@ -361,6 +361,12 @@ PROMPT_OVERRIDES = {
     "advla_prompt_processor": {"default_task": "default_task"},
     "advla_tokenizer_processor": {"max_length": "tokenizer_max_length"},
 }
+# Runtime settings of the active config that a saved postprocessor is rebuilt with: the absolute-action step
+# counts `n_action_steps` per-step actions per chunk anchor, which must be the count the policy's queue runs
+# with now (`--policy.n_action_steps=2` on a checkpoint saved with 4), not the one saved in the JSON.
+RUNTIME_POST_OVERRIDES = {
+    "advla_chunk_absolute_actions": {"n_action_steps": "n_action_steps"},
+}
 
 
 def make_advla_pre_post_processors_from_pretrained(
@@ -377,9 +383,11 @@ def make_advla_pre_post_processors_from_pretrained(
 
     The saved pipelines are loaded with the active config's prompt settings over the saved ones
     (`PROMPT_OVERRIDES`: `--policy.default_task`, `--policy.tokenizer_max_length` on a checkpoint reach the
-    prompt), and with stats handed in as normalizer overrides (fine-tuning on a new dataset:
-    `lerobot-train --policy.path=`) passed through `widen_degenerate_quantiles` as a fresh pipeline's are.
-    Explicit overrides win over the config's values. `dataset_stats` / `dataset_meta` are not used: a saved
+    prompt), with its `n_action_steps` in the absolute-action post step (`RUNTIME_POST_OVERRIDES`, set on the
+    loaded step: the chunk anchor is kept for as many per-step actions as the policy's queue holds now), and
+    with stats handed in as normalizer overrides (fine-tuning on a new dataset: `lerobot-train --policy.path=`)
+    passed through `widen_degenerate_quantiles` as a fresh pipeline's are. Explicit overrides win over the
+    config's values. `dataset_stats` / `dataset_meta` are not used: a saved
     pipeline takes new stats only as normalizer overrides, as LeRobot's own loader does.
     """
     from copy import deepcopy
@@ -394,5 +402,13 @@ def make_advla_pre_post_processors_from_pretrained(
         if overrides.get(step, {}).get("stats") is not None:
             overrides[step] = {**overrides[step], "stats": widen_degenerate_quantiles(overrides[step]["stats"], config)}
     load_options.setdefault("trust_remote_code", getattr(config, "trust_remote_code", False))
-    return load_pretrained_policy_processors(pretrained_path, preprocessor_overrides=pre,
-                                             postprocessor_overrides=post, **load_options)
+    explicit = {step: set(fields) for step, fields in post.items()}  # the caller's own post overrides win
+    preprocessor, postprocessor = load_pretrained_policy_processors(
+        pretrained_path, preprocessor_overrides=pre, postprocessor_overrides=post, **load_options)
+    # Set on the loaded steps rather than passed as overrides: a pipeline saved without the step still loads.
+    for step in postprocessor.steps:
+        name = getattr(type(step), "_registry_name", None)
+        for field_name, attr in RUNTIME_POST_OVERRIDES.get(name, {}).items():
+            if field_name not in explicit.get(name, set()):
+                setattr(step, field_name, getattr(config, attr))
+    return preprocessor, postprocessor

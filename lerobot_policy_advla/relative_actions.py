@@ -32,8 +32,9 @@ reference. Subclassing means LeRobot's `make_pre_post_processors(pretrained_path
 reference after a reload (`_reconnect_relative_absolute_steps` matches by isinstance). One departure:
 LeRobot's post step uses the *latest* cached state unless a caller binds the policy's action queue to it
 (LeRobot 0.7's `bind_relative_anchor`), which is wrong for per-step actions popped from a queue after the
-observation changed. With `n_action_steps` set, `ChunkAbsoluteActionsStep` latches the state at the first
-action of every chunk and keeps it for the chunk's `n_action_steps` actions, whoever calls it.
+observation changed. With `n_action_steps` set (the policy's runtime value when LeRobot's
+`make_pre_post_processors` loads the processors for it), `ChunkAbsoluteActionsStep` latches the state at the
+first action of every chunk and keeps it for the chunk's `n_action_steps` actions, whoever calls it.
 
 LeRobot's own helpers for its additive relative actions (`to_relative_actions`, the RTC prefix
 re-anchoring in `lerobot.policies.rtc.reanchor_relative_rtc_prefix`) would silently apply plain
@@ -334,8 +335,11 @@ class ChunkAbsoluteActionsStep(AbsoluteActionsProcessorStep):
         preprocessed to predict it;
       - action (B, A), one step popped from the policy's queue: with `n_action_steps` set, the state
         cached when the first action of the current chunk came through, kept for `n_action_steps`
-        calls (the policy's queue length). The count must restart with every episode, as the policy's
-        queue does: `reset()` (LeRobot's rollout engines call `postprocessor.reset()`), or
+        calls (the policy's queue length: a processor loaded for a policy through LeRobot's
+        `make_pre_post_processors(config, pretrained_path=...)` takes the config's runtime
+        `n_action_steps`, `processor_advla.RUNTIME_POST_OVERRIDES`; where lerobot-rollout binds the policy's
+        queue, a chunk starts when the queue was refilled, and a queue of another length raises). The count
+        must restart with every episode, as the policy's queue does: `reset()` (LeRobot's rollout engines call `postprocessor.reset()`), or
         `reset_chunk_anchors()` from the policy's own `reset()` for loops that only reset the policy
         (`lerobot-eval`). With `n_action_steps=None` the latest cached state is used, which is only
         right when a new chunk is predicted at every step.
@@ -352,6 +356,7 @@ class ChunkAbsoluteActionsStep(AbsoluteActionsProcessorStep):
     _anchor: Tensor | None = field(default=None, init=False, repr=False)
     _prev_rpy: Tensor | None = field(default=None, init=False, repr=False)
     _steps_in_chunk: int = field(default=0, init=False, repr=False)
+    _queued_last: int | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.n_action_steps is not None and self.n_action_steps < 1:
@@ -388,11 +393,40 @@ class ChunkAbsoluteActionsStep(AbsoluteActionsProcessorStep):
         new_transition[TransitionKey.ACTION] = self._one_step(action)
         return new_transition
 
+    def _queued_actions(self) -> int | None:
+        """The policy's queue length after it popped this action, when LeRobot bound the queue to the pre step
+        (`bind_relative_anchor`, lerobot-rollout's sync engine); None otherwise."""
+        count = getattr(self.relative_step, "_count_queued_actions", None)
+        return None if count is None else int(count())
+
     def _one_step(self, action: Tensor) -> Tensor:
-        """(B, A) delta -> (B, A) absolute, against the latched chunk anchor."""
-        new_chunk = (
-            self.n_action_steps is None or self._anchor is None or self._steps_in_chunk >= self.n_action_steps
-        )
+        """(B, A) delta -> (B, A) absolute, against the latched chunk anchor.
+
+        A chunk starts at the first call, after `reset()`, and then every `n_action_steps` calls; where the
+        policy's queue is bound (`_queued_actions`), whenever the queue did not shrink since the last call
+        (it was refilled: a new chunk, also after `drop_queued_actions`). There a chunk that starts with
+        other than `n_action_steps - 1` actions left in the queue means the policy runs another
+        `n_action_steps` than this step counts, and raises.
+        """
+        queued = self._queued_actions()
+        if queued is not None:
+            new_chunk = self._anchor is None or self._queued_last is None or queued >= self._queued_last
+            if new_chunk and self.n_action_steps is not None and queued + 1 != self.n_action_steps:
+                raise ValueError(
+                    f"ChunkAbsoluteActionsStep keeps a chunk's anchor for n_action_steps={self.n_action_steps} "
+                    f"actions, but the policy's queue holds {queued + 1} per chunk (its n_action_steps): the "
+                    f"actions after the first {min(queued + 1, self.n_action_steps)} of a chunk would be made "
+                    "absolute against the wrong state. Expected the postprocessor's advla_chunk_absolute_actions "
+                    "n_action_steps to equal the policy's. Fix: load the processors with LeRobot's "
+                    "make_pre_post_processors(policy.config, pretrained_path=...) (it passes the policy's "
+                    "n_action_steps), or pass postprocessor_overrides={'advla_chunk_absolute_actions': "
+                    f"{{'n_action_steps': {queued + 1}}}}}."
+                )
+            self._queued_last = queued
+        else:
+            new_chunk = (
+                self.n_action_steps is None or self._anchor is None or self._steps_in_chunk >= self.n_action_steps
+            )
         if new_chunk:
             self._anchor = self._cached_state().detach().clone()
             self._prev_rpy = None
@@ -408,6 +442,7 @@ class ChunkAbsoluteActionsStep(AbsoluteActionsProcessorStep):
         self._anchor = None
         self._prev_rpy = None
         self._steps_in_chunk = 0
+        self._queued_last = None
 
     def get_config(self) -> dict[str, Any]:
         return {"enabled": self.enabled, "n_action_steps": self.n_action_steps}
