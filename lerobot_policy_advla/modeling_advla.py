@@ -45,6 +45,7 @@ from .scoring import Scoring, pad_sequences
 from .selection import Candidates, rule_for
 from .structures import ADVLAOutput, ModelInputs, Prefix
 from .textual_fast import make_codec
+from .verifier import mask_leftover_padding
 from .verify_head import DraftValueHead
 
 logger = logging.getLogger(__name__)
@@ -542,9 +543,10 @@ class ADVLAPolicy(PreTrainedPolicy):
         RTC (LeRobot's call: `inference_delay`, `prev_chunk_left_over` (T, A) or (B, T, A), normalized, the
         previous chunk's unexecuted steps from the engine's cursor on): the drafts are guided (`ADVLAModel.draft`,
         `rtc_fixed_steps`). `execution_horizon` may come in `kwargs`.
-        coherence_tail (B, T, A): the previous chunk's unexecuted steps, for selection='coherent'. None: the
-        leftover when one is given (rows beyond the chunk dropped; rows past the real leftover are the engine's
-        padding, its last action repeated), else an episode's first chunk (verified). `select_action` passes
+        coherence_tail (B, T, A): the previous chunk's unexecuted steps, for selection='coherent' (NaN rows are
+        not part of the plan). None: the leftover when one is given (rows beyond the chunk dropped; the rows past
+        the real leftover, the engine's padding that repeats its last action, are left out of the comparison,
+        `verifier.mask_leftover_padding`), else an episode's first chunk (verified). `select_action` passes
         its own. The call keeps no state."""
         self.eval()
         inputs = self.prepare_inputs(batch)
@@ -555,7 +557,8 @@ class ADVLAPolicy(PreTrainedPolicy):
         from_leftover = (coherence_tail is None and prev_chunk_left_over is not None
                          and rule_for(self.config.selection).uses_tail and self.config.inference_mode == "adv")
         if from_leftover:  # the plan the RTC engine hands over: the previous chunk's unexecuted steps
-            coherence_tail = self.model.rtc_prefix(prev_chunk_left_over, ids.shape[0], 1, prev_chunk_left_over)
+            coherence_tail = mask_leftover_padding(  # LeRobot's padding rows (its last action repeated) left out
+                self.model.rtc_prefix(prev_chunk_left_over, ids.shape[0], 1, prev_chunk_left_over))
         out = self.model.sample_actions(*inputs, noise=noise, generator=generator,
                                         coherence_tail=coherence_tail, **rtc)
         self.last_diagnostics = self.diagnostics(out)

@@ -164,13 +164,42 @@ def coherence_distances(drafts: Tensor, tail: Tensor) -> Tensor:
     drafts (B, M, H, A) start at the step where the previous chunk's execution stopped; tail (B, T, A), T <= H,
     is that chunk's unexecuted rest, step j of the tail and step j of a draft being the same time step. Returns
     the mean squared distance over those T steps, (B, M): 0 for a draft that continues the tail exactly.
+    A tail row holding a NaN is not part of the plan (`mask_leftover_padding`: LeRobot's padding of an RTC
+    leftover) and is left out, the mean being over a sample's other rows; each sample needs one such row.
     """
     B, M, H, A = drafts.shape
     if tail.ndim != 3 or tail.shape[0] != B or tail.shape[-1] != A or not 1 <= tail.shape[1] <= H:
         raise ValueError(f"tail must be (B={B}, T, A={A}) with 1 <= T <= H={H} (the previous chunk's unexecuted "
                          f"steps); got {tuple(tail.shape)}.")
     T = tail.shape[1]
-    return (drafts[:, :, :T].float() - tail.float()[:, None]).pow(2).mean((2, 3))
+    real = ~torch.isnan(tail).any(-1)  # (B, T)
+    if bool(real.all()):
+        return (drafts[:, :, :T].float() - tail.float()[:, None]).pow(2).mean((2, 3))
+    if not bool(real.any(1).all()):
+        raise ValueError("tail has a sample whose every row is NaN (padding): each sample's plan needs one real step.")
+    sq = (drafts[:, :, :T].float() - tail.float().nan_to_num()[:, None]).pow(2).mean(-1)  # (B, M, T)
+    w = real.float()[:, None]  # (B, 1, T)
+    return (sq * w).sum(-1) / w.sum(-1)
+
+
+def mask_leftover_padding(leftover: Tensor) -> Tensor:
+    """An RTC leftover (B, T, A) with LeRobot's padding rows set to NaN, for `coherence_distances`.
+
+    LeRobot's RTC engines pad a leftover shorter than `execution_horizon` by repeating its last action
+    (`lerobot.inference.prediction._prepare_continuation`) and pass no length. The padding is therefore read
+    off the rows: in the run of rows identical to the last one that ends the leftover, all but the run's first
+    row (the real last action) become NaN. A real leftover that ends in identical actions loses those repeats
+    as well, which only drops steps that equal the one kept. Row 0 is never masked.
+    """
+    if leftover.ndim != 3 or leftover.shape[1] < 2:
+        return leftover
+    same = (leftover == leftover[:, -1:]).all(-1)  # (B, T): equal to the last row
+    run = same.flip(1).long().cumprod(1).flip(1).bool()  # (B, T): in the run of such rows that ends the leftover
+    pad = torch.zeros_like(run)
+    pad[:, 1:] = run[:, 1:] & run[:, :-1]  # in the run, after its first row
+    if not bool(pad.any()):
+        return leftover
+    return leftover.masked_fill(pad[..., None], float("nan"))
 
 
 def draft_errors(drafts: Tensor, target: Tensor, is_pad: Tensor | None = None) -> Tensor:

@@ -148,3 +148,69 @@ def test_adaptive_coherent_runs_a_first_draft_near_the_plan_and_drafts_fixed_m_e
     torch.testing.assert_close(out.actions[0], drafts[0, 0])
     torch.testing.assert_close(out.actions[1], fixed.actions[1])
     torch.testing.assert_close(out.coherence, d[[0, 1], out.chosen])
+
+
+def lerobot_padded(leftover: torch.Tensor, horizon: int) -> torch.Tensor:
+    """A leftover (T, A) as LeRobot's RTC engines hand it over: its last action repeated up to `horizon` rows
+    (`lerobot.inference.prediction._prepare_continuation`)."""
+    from lerobot.inference.prediction import _prepare_continuation
+
+    return _prepare_continuation(leftover, None, model_action_dim=leftover.shape[-1], horizon=horizon,
+                                 device="cpu", relative_step=None, normalizer_step=None)
+
+
+@torch.no_grad()
+def test_coherent_leaves_the_leftover_padding_out_of_the_comparison():
+    """Under RTC the plan is `prev_chunk_left_over`, which LeRobot pads to the execution horizon by repeating the
+    leftover's last action; those rows are no plan (RTC's own guidance weights them lowest). Draft 0 continues the
+    2 real rows exactly, draft 1 is 0.1 off on them but equals the padding. Two versions of draft 0 that differ
+    only on the padding rows (equal to it, or 1 away) must both run: comparing the padded leftover whole (the bug)
+    runs draft 1 for the second."""
+    from lerobot_policy_advla.modeling_advla import ADVLAPolicy
+    from lerobot_policy_advla.verifier import mask_leftover_padding
+
+    torch.manual_seed(0)
+    cfg = tiny_config(selection="coherent")  # M = 4, H = 8; no RTC processor: drafts are selected, not guided
+    policy = ADVLAPolicy(cfg).eval()  # untrained expert (zero-init out_proj): every draft is its noise
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    batch = pre(raw_batch(1, cfg.chunk_size, seed=3))
+    M, H, horizon = cfg.num_drafts, cfg.chunk_size, 4
+    g = torch.Generator().manual_seed(1)
+    real = torch.randn(2, ACTION_DIM, generator=g) * 0.5  # the previous chunk's 2 unexecuted steps
+    leftover = lerobot_padded(real, horizon)  # (4, A): rows 2, 3 repeat row 1
+    assert torch.equal(leftover[2:], real[-1:].expand(2, -1))
+    torch.testing.assert_close(mask_leftover_padding(leftover[None])[0, :2], real)
+    assert torch.isnan(mask_leftover_padding(leftover[None])[0, 2:]).all()
+
+    noise = torch.randn(1, M, H, ACTION_DIM, generator=g) + 3.0  # drafts 2, 3: far from everything
+    noise[0, 1, :2], noise[0, 1, 2:horizon] = real + 0.1, leftover[2:]
+    picks = []
+    for off_padding in (0.0, 1.0):
+        noise[0, 0, :2], noise[0, 0, 2:horizon] = real, leftover[2:] + off_padding
+        out = policy.predict_action_chunk(batch, noise=noise.clone(), inference_delay=1, prev_chunk_left_over=leftover)
+        torch.testing.assert_close(out[0], noise[0, policy.last_diagnostics["chosen"][0]])  # a draft is its noise
+        picks.append(policy.last_diagnostics["chosen"])
+        assert policy.last_diagnostics["coherence_tail"] == "prev_chunk_left_over"
+    assert picks == [[0], [0]], f"draft 0 continues the real leftover; picks per padding offset: {picks}"
+    assert policy.last_diagnostics["coherence_distance"] == [0.0]
+
+
+def test_leftover_padding_mask_keeps_real_rows_and_per_sample_lengths():
+    """`mask_leftover_padding`: per sample, the run of rows equal to the last one loses all but its first row;
+    a leftover without a repeat is returned as it is (the same tensor); `coherence_distances` averages over the
+    real rows only and refuses a sample with none."""
+    from lerobot_policy_advla.verifier import mask_leftover_padding
+
+    g = torch.Generator().manual_seed(0)
+    rows = torch.randn(2, 4, 3, generator=g)
+    rows[0, 2:] = rows[0, 1]  # sample 0: 2 real rows, padded; sample 1: 4 real rows
+    masked = mask_leftover_padding(rows)
+    assert torch.isnan(masked[0, 2:]).all() and torch.isfinite(masked[0, :2]).all() and torch.isfinite(masked[1]).all()
+    unpadded = rows[1:]
+    assert mask_leftover_padding(unpadded) is unpadded
+    drafts = torch.randn(2, 3, 5, 3, generator=g)
+    d = coherence_distances(drafts, masked)
+    torch.testing.assert_close(d[0], (drafts[0, :, :2] - rows[0, :2]).pow(2).mean((1, 2)))
+    torch.testing.assert_close(d[1], (drafts[1, :, :4] - rows[1]).pow(2).mean((1, 2)))
+    with pytest.raises(ValueError, match="every row is NaN"):
+        coherence_distances(drafts, torch.full((2, 4, 3), float("nan")))

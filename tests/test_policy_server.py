@@ -175,6 +175,39 @@ def test_policy_runner_serves_each_declared_mode(case, overrides, mode):
         assert policy.last_diagnostics["selected_by"] == "coherence"
         assert policy.last_diagnostics["coherence_tail"] == "prev_chunk_left_over"
         assert "perplexity" not in policy.last_diagnostics
+        assert_served_coherent_follows_the_leftover(policy, run)
+
+
+def assert_served_coherent_follows_the_leftover(policy: ADVLAPolicy, run: PolicyRunner) -> None:
+    """Alignment through the server's call: a leftover equal to draft k's first 2 steps (shorter than the
+    execution horizon, so LeRobot pads it with its last step) runs draft k. Both requests start from one seed,
+    so they draw the same noises; the untrained expert's velocity is 0, so an unguided draft is its noise, and
+    guidance leaves draft k's first 2 steps as they are (they already equal the leftover): its distance is 0."""
+    seen = []
+    sample_actions = policy.model.sample_actions
+
+    def observed(*args, **kwargs):  # the call's ADVLAOutput (its drafts), as predict_action_chunk's returns it
+        seen.append(sample_actions(*args, **kwargs))
+        return seen[-1]
+
+    policy.model.sample_actions = observed
+    try:
+        obs = observation(policy.config, seed=2)
+        torch.manual_seed(11)
+        first = run.predict(obs, mode=RTC)  # no leftover: an episode's first chunk, verified
+        drafts, verified = seen[-1].drafts, int(seen[-1].chosen[0])
+        k = (verified + 1) % drafts.shape[1]  # not the verifier's pick
+        leftover = drafts[0, k, :2].detach().clone()  # (2, A), normalized model actions as the client sends them
+        torch.manual_seed(11)
+        run.predict(obs, mode=RTC, inference_delay=1, model_continuation=leftover,
+                    canonical_continuation=first.canonical_actions[:2])
+    finally:
+        policy.model.sample_actions = sample_actions
+    diag = policy.last_diagnostics
+    assert diag["selected_by"] == "coherence" and diag["rtc_guided"] is True
+    assert diag["chosen"] == [k], f"a leftover equal to draft {k}'s first steps ran draft {diag['chosen']}"
+    torch.testing.assert_close(seen[-1].drafts[0, k, :2], leftover)
+    assert diag["coherence_distance"] == [0.0]
 
 
 def test_chunk_relative_policy_runner_postprocesses_whole_chunks():
