@@ -183,6 +183,7 @@ def test_sync_rollout_runs_a_chunk_relative_checkpoint(relative_checkpoint, tmp_
     context binds the policy's queue to ADVLA's relative step, and every executed target is its chunk's delta
     made absolute against the arm's state when the chunk was predicted (run with --policy.n_action_steps=2
     on a checkpoint saved with 4)."""
+    from lerobot.lerobot_types import TransitionKey
     from lerobot.rollout.context import build_rollout_context
     from lerobot.rollout.strategies import create_strategy
     from lerobot.rollout.strategies.core import send_next_action
@@ -213,8 +214,6 @@ def test_sync_rollout_runs_a_chunk_relative_checkpoint(relative_checkpoint, tmp_
             step = send_next_action(obs_processed, obs, ctx, strategy._require_interpolator())
             if step is None:
                 continue
-            from lerobot.lerobot_types import TransitionKey
-
             action = step[TransitionKey.ACTION]
             states.append(torch.tensor([obs[f"joint_{i}.pos"] for i in range(DIM)], dtype=torch.float64))
             executed.append(torch.tensor([action[f"joint_{i}.pos"] for i in range(DIM)], dtype=torch.float64))
