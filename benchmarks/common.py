@@ -590,12 +590,13 @@ def text_layers(setup: PolicySetup) -> int:
 
 
 def smolvla_config(setup: PolicySetup, *, num_vlm_layers: int | None = None, num_steps: int = 10,
-                   train_vlm: bool = False):
+                   train_vlm: bool = False, load_vlm_weights: bool = False):
     """LeRobot's SmolVLA on the same folder, cameras, resolution and chunk length.
 
     num_vlm_layers: None = all text layers of the backbone (the matched size); SmolVLA's own default keeps the
     first 16. train_vlm=True unfreezes the VLM (`train_expert_only=False`, vision encoder trainable), so it trains
-    the same parts as ADVLA's defaults (`train_vlm=True`, `freeze_vision_encoder=False`).
+    the same parts as ADVLA's defaults (`train_vlm=True`, `freeze_vision_encoder=False`). load_vlm_weights=True
+    reads the folder's weights (a local SmolVLM checkpoint) instead of a random init from its config.
     """
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
@@ -604,7 +605,7 @@ def smolvla_config(setup: PolicySetup, *, num_vlm_layers: int | None = None, num
     inputs, outputs = setup.features.policy_features()
     side = setup.features.image_size
     return SmolVLAConfig(
-        vlm_model_name=str(setup.folder), load_vlm_weights=False, device=setup.device,
+        vlm_model_name=str(setup.folder), load_vlm_weights=load_vlm_weights, device=setup.device,
         input_features=inputs, output_features=outputs, chunk_size=setup.chunk_size, n_action_steps=setup.chunk_size,
         num_steps=num_steps, resize_imgs_with_padding=(side, side),
         num_vlm_layers=num_vlm_layers or text_layers(setup),

@@ -368,3 +368,71 @@ def test_report_copies_the_scripts_outputs_into_the_readme(tmp_path):
     assert body.index("Latency per chunk") < body.index("MetaWorld success")  # fixed order: latency first
     assert text.startswith("intro") and text.rstrip().endswith("after")
     assert report.update(readme, results) == text  # idempotent
+
+
+# ---- the GPU rows --------------------------------------------------------------------------------------------
+
+
+def _gpu_rows_median(res: dict, name: str) -> float:
+    """The median (ms) of a row, or of a phase of `adv M=8`'s recipe ('adv M=8 phases: verify')."""
+    if " phases: " in name:
+        row, phase = name.split(" phases: ")
+        return res["rows"][row]["phases"][phase]["median_ms"]
+    return res["rows"][name]["total"]["median_ms"]
+
+
+def test_gpu_rows_smoke(smolvlm_tokenizer_json, tmp_path):
+    """The one-script GPU run at tiny size on the CPU: every row timed in every round, each target's value is the
+    ratio of the medians it names, the training ratio that of the samples/s, and the machine and commit recorded."""
+    import gpu_rows
+
+    stem = tmp_path / "gpu"
+    gpu_rows.main(["--device", "cpu", "--backbone", "tiny", "--dtype", "float32", "--rounds", "2", "--warmup", "1",
+                   "--train-rounds", "1", "--train-warmup", "0", "--train-batch-size", "2", "--chunk-size", "4",
+                   "--action-dim", "3", "--state-dim", "3", "--skip-memory", "--out", str(stem)])
+    res = _read(stem)
+    info = res["machine"]
+    _check_machine(info)
+    assert {"torch", "torch_cuda", "transformers", "lerobot", "python", "git_commit_full", "git_tree_clean"} <= set(info)
+    assert res["benchmark"] == "gpu_rows" and res["setup"]["rounds_done"] == 2 and res["setup"]["dtype"] == "float32"
+    rows = res["rows"]
+    ar_rows = [n for n in rows if n.startswith("ar@T=")]
+    assert {"adv M=8", "diffusion", "smolvla 10 steps"} <= set(rows) and len(ar_rows) == 1 and "ar" not in rows
+    assert all(row["total"]["n"] == 2 for row in rows.values()), {n: r["total"]["n"] for n, r in rows.items()}
+    assert res["model_sizes"]["advla"]["vocab"] == res["model_sizes"]["smolvla 10 steps"]["vocab"]  # same folder
+    t = res["targets"]
+    assert {"adv_M8_over_diffusion", "adv_M8_over_smolvla 10 steps", f"{ar_rows[0]}_over_adv_M8",
+            "verify_over_lm_forward_M8", "adv_M8_ms"} <= set(t)
+    assert t["adv_M8_over_diffusion"]["baseline"] == "diffusion"
+    assert t["adv_M8_over_smolvla 10 steps"]["baseline"] == "smolvla 10 steps"
+    for name, target in t.items():
+        assert target["applies"] is False, name  # CPU, tiny: not the run the targets are stated for
+        if target["baseline"] is None:
+            assert target["value"] == _gpu_rows_median(res, target["numerator"]), name
+            continue
+        ratio = _gpu_rows_median(res, target["numerator"]) / _gpu_rows_median(res, target["baseline"])
+        assert target["value"] == pytest.approx(ratio, rel=1e-9), name
+    train = res["training"]
+    assert train["rounds"] == 1 and train["autocast"] == "none"
+    for row in train["rows"].values():
+        assert row["samples_per_s"] == pytest.approx(2 / (row["step"]["median_ms"] / 1e3))
+    tp = train["targets"]["advla_over_smolvla_throughput"]
+    assert tp["value"] == pytest.approx(train["rows"]["smolvla"]["step"]["median_ms"]
+                                        / train["rows"]["advla"]["step"]["median_ms"])
+    md = stem.with_suffix(".md").read_text()
+    assert "| adv M=8 |" in md and "| advla |" in md and info["git_commit_full"] in md
+
+
+def test_gpu_rows_rounds_stop_at_the_deadline():
+    """Interleaved rounds: every variant once per round; past the deadline only the first timed round runs."""
+    import time
+
+    import gpu_rows
+
+    calls: list[str] = []
+    fns = {name: (lambda n=name: calls.append(n)) for name in ("a", "b", "c")}
+    out = gpu_rows.timed_rounds(fns, rounds=4, warmup=1, device=torch.device("cpu"), deadline=time.monotonic() + 60)
+    assert [len(v) for v in out.values()] == [4, 4, 4] and len(calls) == 15
+    assert all(sorted(calls[i : i + 3]) == ["a", "b", "c"] for i in range(0, 15, 3))  # each round calls each once
+    out = gpu_rows.timed_rounds(fns, rounds=4, warmup=0, device=torch.device("cpu"), deadline=time.monotonic() - 1)
+    assert [len(v) for v in out.values()] == [1, 1, 1]
