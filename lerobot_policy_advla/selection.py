@@ -9,6 +9,10 @@ enough (`adaptive_test`). The model runs what the rule asks for and hands it a `
 Adding a rule is one class here, decorated with `@register` (and its test): `ADVLAConfig.selection` accepts
 every registered name and `validate` runs from `ADVLAConfig.__post_init__`.
 
+The dependency runs one way: configuration_advla.py imports this module (to build its `Selection` literal and
+validate), and this module never imports the config. A rule reads only the fields `RuleSettings` declares; the
+config satisfies that protocol (tests/test_selection.py checks both, and that no rule reads anything else).
+
     rule = rule_for(config.selection)
     choice = rule.pick(Candidates(drafts, scores, confidence, tail), config)  # choice.actions (B, H, A)
 """
@@ -17,15 +21,30 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple, Protocol
 
 import torch
 from torch import Tensor
 
 from .verifier import coherence_distances, draft_spread, fused_scores, select_drafts
 
-if TYPE_CHECKING:
-    from .configuration_advla import ADVLAConfig
+
+
+class RuleSettings(Protocol):
+    """The config fields a rule reads (`ADVLAConfig` has each under the same name; docs/configuration.md)."""
+
+    selection: str  # the rule's own name
+    selection_k: int  # K of selection=kth
+    num_drafts: int  # M
+    adaptive_drafts: int  # m0 of adaptive M (0: off)
+    draft_agreement: float  # adaptive M: mean pairwise squared distance that suffices
+    coherence_threshold: float  # adaptive M with selection=coherent: distance to the tail that suffices
+    fusion_weight: float  # w of selection=fused
+    verify_rounds: int  # refine rounds after the verify pass
+    drafter: str  # flow | masked | both
+    chunk_size: int  # H
+    n_action_steps: int  # steps executed per chunk
+    action_frame: str  # absolute | chunk_relative
 
 
 @dataclass
@@ -79,7 +98,7 @@ class SelectionRule:
         """Whether the model runs the verify pass (and `verify_rounds`) before `pick`."""
         return True
 
-    def validate(self, config: ADVLAConfig) -> None:
+    def validate(self, config: RuleSettings) -> None:
         """Refuse field values this rule cannot run, naming the field and the fix (`ADVLAConfig.__post_init__`)."""
         self.validate_adaptive(config)
         if config.coherence_threshold:
@@ -89,7 +108,7 @@ class SelectionRule:
                 "--policy.selection=coherent."
             )
 
-    def validate_adaptive(self, config: ADVLAConfig) -> None:
+    def validate_adaptive(self, config: RuleSettings) -> None:
         low, m = self.min_adaptive_drafts, config.adaptive_drafts
         if m and not low <= m < config.num_drafts:
             raise ValueError(
@@ -97,15 +116,15 @@ class SelectionRule:
                 f"it would never save one). Got adaptive_drafts={m}, num_drafts={config.num_drafts}."
             )
 
-    def pick(self, c: Candidates, config: ADVLAConfig) -> Choice:
+    def pick(self, c: Candidates, config: RuleSettings) -> Choice:
         raise NotImplementedError
 
-    def adaptive_test(self, config: ADVLAConfig, tail: Tensor | None) -> AdaptiveTest | None:
+    def adaptive_test(self, config: RuleSettings, tail: Tensor | None) -> AdaptiveTest | None:
         """Adaptive M's acceptance test (None: draft all M). Default: the drafts agree, mean pairwise squared
         distance <= `draft_agreement`; an agreeing sample runs its first draft unverified."""
         return lambda first: Acceptance(draft_spread(first) <= config.draft_agreement, None, None)
 
-    def chunk_refusal(self, config: ADVLAConfig) -> str | None:
+    def chunk_refusal(self, config: RuleSettings) -> str | None:
         """Why plain served chunks (`ExecutionMode.CHUNK`) cannot run this rule, with the fix; None: they can."""
         return None
 
@@ -137,10 +156,10 @@ class RankingRule(SelectionRule):
 
     order: ClassVar[str] = "argmin"
 
-    def ranking(self, c: Candidates, config: ADVLAConfig) -> Tensor:
+    def ranking(self, c: Candidates, config: RuleSettings) -> Tensor:
         return c.scores  # (B, M)
 
-    def pick(self, c: Candidates, config: ADVLAConfig) -> Choice:
+    def pick(self, c: Candidates, config: RuleSettings) -> Choice:
         sel = select_drafts(self.ranking(c, config), self.order, k=config.selection_k, generator=c.generator,
                             drafts=c.drafts)
         return Choice(actions=take(c.drafts, sel.index), index=sel.index, margin=sel.margin)
@@ -159,7 +178,7 @@ class Kth(RankingRule):
 
     name, order = "kth", "kth"
 
-    def validate(self, config: ADVLAConfig) -> None:
+    def validate(self, config: RuleSettings) -> None:
         super().validate(config)
         if config.selection_k > config.num_drafts:
             raise ValueError(
@@ -196,7 +215,7 @@ class VerifiedMean(RankingRule):
     name = "verified_mean"
     executes_a_draft = False
 
-    def pick(self, c: Candidates, config: ADVLAConfig) -> Choice:
+    def pick(self, c: Candidates, config: RuleSettings) -> Choice:
         sel = select_drafts(c.scores, "argmin", k=config.selection_k, generator=c.generator, drafts=c.drafts)
         keep = sel.rank_order[:, : (c.drafts.shape[1] + 1) // 2]  # (B, ceil(M/2))
         actions = c.drafts.gather(1, keep[..., None, None].expand(-1, -1, *c.drafts.shape[2:])).mean(1)
@@ -216,10 +235,10 @@ class DraftMean(SelectionRule):
     def verifies(self, tail: Tensor | None) -> bool:
         return False
 
-    def pick(self, c: Candidates, config: ADVLAConfig) -> Choice:
+    def pick(self, c: Candidates, config: RuleSettings) -> Choice:
         return Choice(actions=c.drafts.mean(1))
 
-    def validate(self, config: ADVLAConfig) -> None:
+    def validate(self, config: RuleSettings) -> None:
         super().validate(config)
         if config.verify_rounds:
             raise ValueError(
@@ -235,12 +254,12 @@ class Fused(RankingRule):
     name = "fused"
     needs_confidence = True
 
-    def ranking(self, c: Candidates, config: ADVLAConfig) -> Tensor:
+    def ranking(self, c: Candidates, config: RuleSettings) -> Tensor:
         if c.confidence is None:
             raise ValueError("selection='fused' needs the drafts' confidence (draft_with_confidence).")
         return fused_scores(c.scores, c.confidence, config.fusion_weight)
 
-    def validate(self, config: ADVLAConfig) -> None:
+    def validate(self, config: RuleSettings) -> None:
         super().validate(config)
         if config.drafter == "flow":
             raise ValueError(
@@ -268,14 +287,14 @@ class Coherent(Argmin):
     def verifies(self, tail: Tensor | None) -> bool:
         return tail is None
 
-    def pick(self, c: Candidates, config: ADVLAConfig) -> Choice:
+    def pick(self, c: Candidates, config: RuleSettings) -> Choice:
         if c.tail is None:
             return super().pick(c, config)
         dist = coherence_distances(c.drafts, c.tail.to(c.drafts.device))  # (B, M)
         index = dist.argmin(1)
         return Choice(actions=take(c.drafts, index), index=index, coherence=take(dist, index))
 
-    def adaptive_test(self, config: ADVLAConfig, tail: Tensor | None) -> AdaptiveTest | None:
+    def adaptive_test(self, config: RuleSettings, tail: Tensor | None) -> AdaptiveTest | None:
         """After the first chunk: the nearest of the first drafts runs if it is within `coherence_threshold` of
         the tail. An episode's first chunk (no tail) drafts all M and is verified."""
         if tail is None:
@@ -288,7 +307,7 @@ class Coherent(Argmin):
 
         return test
 
-    def validate(self, config: ADVLAConfig) -> None:
+    def validate(self, config: RuleSettings) -> None:
         self.validate_adaptive(config)
         if config.n_action_steps >= config.chunk_size:
             raise ValueError(
@@ -315,7 +334,7 @@ class Coherent(Argmin):
                 "fixed-M coherent run) or --policy.adaptive_drafts=0."
             )
 
-    def chunk_refusal(self, config: ADVLAConfig) -> str | None:
+    def chunk_refusal(self, config: RuleSettings) -> str | None:
         return (
             "selection='coherent' runs the draft nearest the previous chunk's unexecuted steps, and plain chunks "
             "never tell the policy which steps those are (the engine may replace the queue from the new "
@@ -326,5 +345,5 @@ class Coherent(Argmin):
         )
 
 
-__all__ = ["RULES", "Acceptance", "AdaptiveTest", "Candidates", "Choice", "RankingRule", "SelectionRule", "register",
-           "rule_for", "take"]
+__all__ = ["RULES", "Acceptance", "AdaptiveTest", "Candidates", "Choice", "RankingRule", "RuleSettings",
+           "SelectionRule", "register", "rule_for", "take"]

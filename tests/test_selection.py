@@ -12,8 +12,8 @@ from helpers import ACTION_DIM, raw_batch, tiny_config
 
 from lerobot_policy_advla import ADVLAPolicy, make_advla_pre_post_processors
 from lerobot_policy_advla.configuration_advla import Selection
-from lerobot_policy_advla.selection import (RULES, Acceptance, Candidates, Choice, SelectionRule, register, rule_for,
-                                            take)
+from lerobot_policy_advla.selection import (RULES, Acceptance, Candidates, Choice, RuleSettings, SelectionRule,
+                                            register, rule_for, take)
 
 # the smallest valid config of each built-in rule: a rule without an entry here fails `test_every_rule_...`
 VALID = {
@@ -202,3 +202,68 @@ def test_adaptive_agreement_includes_its_threshold():
     verdict = coherent(first)
     assert verdict.agree.tolist() == [True, True] and verdict.index.tolist() == [1, 1]
     assert verdict.coherence.tolist() == [0.0, 1.0]
+
+
+# ---- the one-way dependency: the config imports the rules, the rules read a protocol ---------------------------
+
+
+def test_selection_module_never_imports_the_config():
+    """selection.py imports neither configuration_advla nor the package's config under any guard (TYPE_CHECKING
+    included): the config knows the rules, the rules know only `RuleSettings`."""
+    import ast
+    import inspect
+
+    import lerobot_policy_advla.selection as selection
+
+    tree = ast.parse(inspect.getsource(selection))
+    imported = [(n.module or "") for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not [m for m in imported if "configuration" in m], imported
+    assert "ADVLAConfig" not in {n.id for n in ast.walk(tree) if isinstance(n, ast.Name)}
+
+
+def test_the_config_satisfies_rule_settings():
+    """Every field `RuleSettings` declares is an `ADVLAConfig` field of that name (so the protocol stays true)."""
+    import dataclasses
+
+    from lerobot_policy_advla import ADVLAConfig
+
+    fields = {f.name for f in dataclasses.fields(ADVLAConfig)}
+    assert set(RuleSettings.__annotations__) <= fields, sorted(set(RuleSettings.__annotations__) - fields)
+
+
+class _OnlySettings:
+    """A config seen through `RuleSettings` alone: reading any other field raises AttributeError."""
+
+    def __init__(self, cfg):
+        for name in RuleSettings.__annotations__:
+            setattr(self, name, getattr(cfg, name))
+
+
+def _rule_configs(name):
+    """The rule's smallest config, and its adaptive-M config where the rule has one."""
+    rule = rule_for(name)
+    yield tiny_config(selection=name, num_drafts=5, **VALID[name])
+    extra = {"coherence_threshold": 0.5} if rule.uses_tail else {}
+    try:
+        yield tiny_config(selection=name, num_drafts=5, adaptive_drafts=rule.min_adaptive_drafts, **extra,
+                          **VALID[name])
+    except ValueError:
+        pass  # the rule refuses adaptive M: nothing more to drive
+
+
+@pytest.mark.parametrize("name", list(VALID))
+def test_rules_read_only_the_settings_they_declare(name):
+    """Each rule's validate, pick, adaptive test and chunk refusal run on a config that exposes only
+    `RuleSettings`: a rule reading an undeclared field fails here with AttributeError naming it."""
+    rule = rule_for(name)
+    for cfg in _rule_configs(name):
+        view = _OnlySettings(cfg)
+        rule.validate(view)
+        rule.chunk_refusal(view)
+        for tail in (False, True):
+            c = _candidates(tail=tail)
+            rule.pick(c, view)
+            test = rule.adaptive_test(view, c.tail)
+            if test is not None and cfg.adaptive_drafts:
+                test(c.drafts[:, : cfg.adaptive_drafts])
