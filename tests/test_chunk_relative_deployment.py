@@ -249,5 +249,7 @@ def test_lerobot_rollout_sync_cli_runs_a_chunk_relative_checkpoint(relative_chec
     ], cwd=tmp_path)
     assert "Rollout finished" in proc.stdout + proc.stderr
     actions = np.array([json.loads(line)["action"] for line in log.read_text().splitlines()])
-    assert duration * fps // 3 <= len(actions) <= duration * fps + 1, f"the arm executed {len(actions)} actions"
+    # the loop is paced by the wall clock, so a slower CPU executes fewer of the duration * fps frames: ask only for
+    # a second chunk (more than RUN_N actions: the queue was refilled and re-anchored once)
+    assert RUN_N < len(actions) <= duration * fps + 1, f"the arm executed {len(actions)} actions"
     assert actions.shape[1] == DIM and np.isfinite(actions).all() and np.ptp(actions, axis=0).max() > 1e-3

@@ -9,6 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import ACTION_DIM, raw_batch, tiny_config
+from tolerance import assert_close_to_signal
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from lerobot_policy_advla import make_advla_pre_post_processors
@@ -118,12 +119,14 @@ def test_adaptive_drafting_equals_fixed_m_where_drafts_disagree_and_stops_where_
     threshold = (spread[0] * spread[1]) ** 0.5
     adaptive = _adaptive_out(policy, batch, noise, 2, threshold)
     assert adaptive.num_drafted.tolist() == [6, 2] and adaptive.agreed.tolist() == [False, True]
-    # sample 0: the same six drafts, scores and choice as fixed M (the rest drafted from noise[:, 2:])
-    torch.testing.assert_close(adaptive.drafts[0], fixed.drafts[0], atol=0, rtol=0)
-    torch.testing.assert_close(adaptive.scores[0], fixed.scores[0], atol=0, rtol=0)
-    torch.testing.assert_close(adaptive.actions[0], fixed.actions[0], atol=0, rtol=0)
+    # sample 0: the same six drafts, scores and choice as fixed M (the rest drafted from noise[:, 2:]); drafted in
+    # batches of 2 + 4 instead of 6, so equal up to the GEMM's rounding on other shapes (relative to the signal)
+    assert_close_to_signal(adaptive.drafts[:1], fixed.drafts[:1], "adaptive.drafts[0]")
+    assert_close_to_signal(adaptive.scores[:1], fixed.scores[:1], "adaptive.scores[0]")
+    assert adaptive.chosen[0] == fixed.chosen[0]
+    assert_close_to_signal(adaptive.actions[:1], fixed.actions[:1], "adaptive.actions[0]")
     # sample 1: its first draft, unverified
-    torch.testing.assert_close(adaptive.actions[1], fixed.drafts[1, 0], atol=0, rtol=0)
+    assert_close_to_signal(adaptive.actions[1:], fixed.drafts[1:, 0], "adaptive.actions[1]")
     # mutation: drafting the rest from the first noises again (a slicing bug) changes sample 0's drafts
     shifted = noise.clone()
     shifted[:, 2:4] = noise[:, :2]
@@ -138,7 +141,7 @@ def test_adaptive_drafting_all_agree_skips_verification(sharp):
     out = _adaptive_out(policy, batch, noise, 2, float("inf"))
     fixed = _adaptive_out(policy, batch, noise, 0, 0.0)
     assert out.scores is None and out.num_drafted.tolist() == [2, 2]
-    torch.testing.assert_close(out.actions, fixed.drafts[:, 0], atol=0, rtol=0)
+    assert_close_to_signal(out.actions, fixed.drafts[:, 0], "adaptive.actions")  # drafted in a batch of 2, not 4
 
 
 @pytest.mark.parametrize("m0", [1, 8, 9])
