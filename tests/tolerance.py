@@ -83,15 +83,19 @@ def assert_close_to_signal(got, want: Tensor, where: str, *, rtol: float = RTOL,
             f"(tests/tolerance.py); this is a change of behaviour.")
 
 
-def assert_decision(got: Tensor, want: Tensor, where: str, margin: Tensor | None, signal: Tensor | None) -> None:
-    """Discrete per-sample decisions (B,) equal, except a sample whose stored margin is below TIE_RTOL * signal:
-    there a different decision raises `NearTie` (the caller skips, reporting it)."""
+def assert_decision(got: Tensor, want: Tensor, where: str, margin: Tensor | None,
+                    signal: Tensor | float | None) -> None:
+    """Discrete per-sample decisions (B,) equal, except a sample whose stored margin (B,) is below TIE_RTOL * signal
+    (a (B,) tensor or one number for all): there a different decision raises `NearTie` (the caller skips, reporting
+    it); anywhere else it fails, naming the samples and margins."""
     assert isinstance(got, Tensor) and got.shape == want.shape, f"{where}: expected shape {tuple(want.shape)}"
     differ = got != want
     if not bool(differ.any()):
         return
     if margin is not None and signal is not None and not BITWISE:
-        tie = margin.detach().double().abs() <= TIE_RTOL * signal.detach().double()
+        margin = margin.detach().double()
+        signal = torch.as_tensor(signal, dtype=torch.float64).expand_as(margin)
+        tie = margin.abs() <= TIE_RTOL * signal
         if bool(tie[differ].all()):
             raise NearTie(f"{where}: samples {differ.nonzero().flatten().tolist()} decided {got[differ].tolist()} "
                           f"instead of {want[differ].tolist()} on a near-tie (stored margin "
