@@ -23,13 +23,15 @@ import torch
 # Convention: a chunk is its integers, each followed by SEPARATOR, then END_MARKER: "12 -3 0 5 1 |".
 #   A Textual FAST chunk whose coefficients are all zero is END_MARKER alone: "|".
 # Convention: an integer is canonical decimal: "0", or an optional "-" then [1-9][0-9]*. No "+", "-0",
-#   leading zeros, or magnitude above MAX_ABS_INT (int64-safe). The bins codec has no "-".
+#   leading zeros, or magnitude above `max_abs` (the module functions: MAX_ABS_INT, int64-safe; the
+#   TextualFastCodec: `max_coefficient`, what a chunk within `max_action` can produce). The bins codec has no "-".
 # Convention: characters of WHITESPACE are allowed (and ignored) before the first integer and after
 #   END_MARKER; anywhere else (a double space, a tab between numbers) the text is malformed.
 END_MARKER = "|"
 SEPARATOR = " "
 WHITESPACE = " \t\n\r"
 MAX_ABS_INT = 2**63 - 1
+MAX_ACTION = 10.0  # TextualFastCodec's default bound on a decoded normalized action |a| (normalized data: |a| ~ 1)
 CodecName = Literal["textual_fast", "bins"]
 
 
@@ -207,10 +209,19 @@ def render(coeffs: torch.Tensor) -> list[str]:
     return texts
 
 
-def parse(texts: Sequence[str], horizon: int, action_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """B texts -> (coeffs (B, H*A) int64 zero-padded, valid (B,) bool). Rows with valid=False are all 0: mask them."""
+def max_coefficient(horizon: int, scale: float, max_action: float) -> int:
+    """The largest |coefficient| a chunk with every |a| <= max_action quantizes to: the orthonormal DCT keeps each
+    dim's L2 norm, so |c_k| <= ||a_d||_2 <= sqrt(H) * max_action, times `scale`, rounded."""
+    _check_positive("max_action", max_action)
+    return math.ceil(scale * math.sqrt(horizon) * max_action)
+
+
+def parse(texts: Sequence[str], horizon: int, action_dim: int, *, max_abs: int = MAX_ABS_INT
+          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """B texts -> (coeffs (B, H*A) int64 zero-padded, valid (B,) bool). Rows with valid=False are all 0: mask them.
+    A coefficient above `max_abs` makes its row invalid."""
     n = _check_dims(horizon, action_dim)
-    return _parse_rows(texts, n, signed=True, min_count=0, max_abs=MAX_ABS_INT)
+    return _parse_rows(texts, n, signed=True, min_count=0, max_abs=max_abs)
 
 
 def encode(actions: torch.Tensor, scale: float) -> list[str]:
@@ -218,22 +229,23 @@ def encode(actions: torch.Tensor, scale: float) -> list[str]:
     return render(quantize(actions, scale))
 
 
-def decode(texts: Sequence[str], horizon: int, action_dim: int, scale: float) -> DecodedActions:
+def decode(texts: Sequence[str], horizon: int, action_dim: int, scale: float, *, max_abs: int = MAX_ABS_INT
+           ) -> DecodedActions:
     """B Textual FAST texts -> DecodedActions((B, H, A) float32, NaN where invalid; valid (B,))."""
-    coeffs, valid = parse(texts, horizon, action_dim)
+    coeffs, valid = parse(texts, horizon, action_dim, max_abs=max_abs)
     return _with_nan(dequantize(coeffs, horizon, action_dim, scale), valid)
 
 
-def is_valid_prefix(text: str, horizon: int, action_dim: int) -> bool:
+def is_valid_prefix(text: str, horizon: int, action_dim: int, *, max_abs: int = MAX_ABS_INT) -> bool:
     """True iff some extension of `text` (possibly text itself) parses. O(len(text)); for constrained decoding."""
     n = _check_dims(horizon, action_dim)
-    return _scan(text, signed=True, min_count=0, max_count=n, max_abs=MAX_ABS_INT)[0] != "dead"
+    return _scan(text, signed=True, min_count=0, max_count=n, max_abs=max_abs)[0] != "dead"
 
 
-def is_complete(text: str, horizon: int, action_dim: int) -> bool:
+def is_complete(text: str, horizon: int, action_dim: int, *, max_abs: int = MAX_ABS_INT) -> bool:
     """True iff `text` parses as it is (same as parse([text], ...)[1][0])."""
     n = _check_dims(horizon, action_dim)
-    return _scan(text, signed=True, min_count=0, max_count=n, max_abs=MAX_ABS_INT)[0] == "done"
+    return _scan(text, signed=True, min_count=0, max_count=n, max_abs=max_abs)[0] == "done"
 
 
 # ----------------------------------------------------------------------------------------- VLA-0 style bins
@@ -295,25 +307,39 @@ def _check_chunk_shape(actions: torch.Tensor, horizon: int, action_dim: int) -> 
 
 @dataclass(frozen=True)
 class TextualFastCodec:
+    """Textual FAST for (H, A) chunks, bounded on the way back: a decoded chunk is valid only if every normalized
+    |a| <= `max_action`. Its grammar (constrained decoding) stops at the coefficients such a chunk can produce
+    (`max_coefficient`), so a runaway number ("625555...") is never written, and `decode` marks a text whose
+    coefficients are each in range but whose chunk is not invalid (NaN) too: AR decoding reports it and falls back,
+    never executing a chunk of 1e17 or of 50 standard deviations. Encoding is unbounded."""
+
     horizon: int
     action_dim: int
     scale: float = 10.0  # FAST default
+    max_action: float = MAX_ACTION
 
     def __post_init__(self):
         _check_dims(self.horizon, self.action_dim)
         _check_positive("scale", self.scale)
+        _check_positive("max_action", self.max_action)
+
+    @property
+    def max_abs(self) -> int:
+        return max_coefficient(self.horizon, self.scale, self.max_action)
 
     def encode(self, actions: torch.Tensor) -> list[str]:
         return encode(_check_chunk_shape(actions, self.horizon, self.action_dim), self.scale)
 
     def decode(self, texts: Sequence[str]) -> DecodedActions:
-        return decode(texts, self.horizon, self.action_dim, self.scale)
+        out = decode(texts, self.horizon, self.action_dim, self.scale, max_abs=self.max_abs)
+        in_range = (out.actions.abs() <= self.max_action).flatten(1).all(1)  # NaN rows (invalid already): False
+        return _with_nan(out.actions, out.valid & in_range)
 
     def is_valid_prefix(self, text: str) -> bool:
-        return is_valid_prefix(text, self.horizon, self.action_dim)
+        return is_valid_prefix(text, self.horizon, self.action_dim, max_abs=self.max_abs)
 
     def is_complete(self, text: str) -> bool:
-        return is_complete(text, self.horizon, self.action_dim)
+        return is_complete(text, self.horizon, self.action_dim, max_abs=self.max_abs)
 
 
 @dataclass(frozen=True)

@@ -269,8 +269,11 @@ def test_cached_ar_decoding_equals_the_familys_own_greedy_decoding(family, sharp
     policy, batch = sharp(family)
     model = policy.model
     images, ids, mask = _inputs(policy, batch)
-    old = model.config.max_action_tokens
+    old, codec = model.config.max_action_tokens, model.codec
     model.config.max_action_tokens = 24
+    # the codec's magnitude bound off (this is about the cache): a random model's long digit runs keep the texts
+    # long enough for a position shift to show (bounded, smolvlm's sharp model writes "0 |" either way)
+    model.codec = dataclasses.replace(codec, max_action=1e15)
     try:
         reference = [_uncached_greedy_text(family, model, images, ids, mask, b, 24) for b in range(2)]
         prefix = model.prefill(images, ids, mask)
@@ -278,7 +281,7 @@ def test_cached_ar_decoding_equals_the_familys_own_greedy_decoding(family, sharp
         shifted = model.decode_ar(dataclasses.replace(prefix, next_position=prefix.next_position + 1)).texts
         assert shifted != reference, f"a +1 position shift went unnoticed: {shifted} vs {reference}"
     finally:
-        model.config.max_action_tokens = old
+        model.config.max_action_tokens, model.codec = old, codec
 
 
 @pytest.mark.parametrize("family", fast_on("paligemma"))

@@ -169,8 +169,9 @@ def test_cached_ar_decoding_has_right_position_ids_and_masks_prompt_padding(shar
     policy, batch = sharp_policy_and_batch
     model = policy.model
     images, ids, mask = _inputs(policy, batch)
-    old = model.config.max_action_tokens
+    old, codec = model.config.max_action_tokens, model.codec
     model.config.max_action_tokens = 40  # enough tokens to diverge, cheap to recompute from scratch
+    model.codec = dataclasses.replace(codec, max_action=1e15)  # magnitude bound off: long texts (this is the cache)
     try:
         reference = [_uncached_greedy_text(model, images, ids, mask, b) for b in range(2)]
         prefix = model.prefill(images, ids, mask)
@@ -187,7 +188,7 @@ def test_cached_ar_decoding_has_right_position_ids_and_masks_prompt_padding(shar
             assert all(texts[b] != reference[b] for b in rows), f"{name} went unnoticed: {texts} vs {reference}"
         # measured: the 40-token texts agree exactly; +1 diverges at characters 1 and 4, padding at character 8
     finally:
-        model.config.max_action_tokens = old
+        model.config.max_action_tokens, model.codec = old, codec
 
 
 def test_token_logprobs_alignment():

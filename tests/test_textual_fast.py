@@ -227,8 +227,8 @@ def _brute_force_check(is_valid_prefix, is_complete, pattern, alphabet, max_len,
 def test_grammar_matches_regex_reference_exhaustively():
     # One number at most (H = A = 1). Any open prefix completes within 3 more characters ("-" -> "-1 |"),
     # so prefixes up to length 3 are fully decided by complete strings up to length 6.
-    codec = TextualFastCodec(1, 1)
-    ws = r"[ \t\n\r]*"
+    codec = TextualFastCodec(1, 1, max_action=1e6)  # bound 1e7: above every number of <= 6 characters (the
+    ws = r"[ \t\n\r]*"                              # magnitude bound has its own test below)
     pattern = ws + r"(?:(?:0|-?[1-9][0-9]*) )?\|" + ws
     _brute_force_check(codec.is_valid_prefix, codec.is_complete, pattern, "01- |\n", max_len=6, prefix_len=3)
 
@@ -279,6 +279,35 @@ def test_bins_grammar_fixed_count_and_range():
     assert codec.is_valid_prefix("0 1 25") and not codec.is_valid_prefix("0 1 256")
     assert not codec.is_valid_prefix("0 1 |") and codec.is_valid_prefix("0 1 2 3 ")
     assert not codec.is_valid_prefix("0 1 2 3 4") and codec.is_complete("0 1 2 3 |")
+
+
+def test_the_codec_refuses_a_runaway_chunk():
+    """A grammar-valid text with a 19-digit coefficient decoded to actions of ~1e17, marked valid, which AR
+    decoding would have executed. The TextualFastCodec's grammar now stops at the coefficients a chunk within
+    `max_action` can produce, and its decode marks a chunk outside +-max_action invalid (NaN), coefficients in
+    range or not; the module functions stay unbounded."""
+    codec = TextualFastCodec(10, 4, 10.0)
+    bound = codec.max_abs
+    assert bound == tf.max_coefficient(10, 10.0, tf.MAX_ACTION) == math.ceil(10.0 * math.sqrt(10) * tf.MAX_ACTION)
+    runaway = "6255555555555555555 |"
+    assert tf.decode([runaway], 10, 4, 10.0).valid.all()  # the unbounded module functions still accept it
+    # each coefficient in range, the chunk not: 32 coefficients at +-bound/2 sum to |a| ~ 50 (the golden ar case)
+    wide = " ".join(str(bound // 2 * (-1) ** (k // 4)) for k in range(32)) + " |"
+    assert tf.decode([wide], 10, 4, 10.0).actions.abs().max() > 2 * tf.MAX_ACTION
+    out = codec.decode([runaway, f"{bound // 2} -{bound // 2} |", f"{bound + 1} |", wide])
+    assert out.valid.tolist() == [False, True, False, False] and out.actions[[0, 2, 3]].isnan().all()
+    assert out.actions[1].abs().max() <= tf.MAX_ACTION
+    assert not codec.is_valid_prefix(str(bound + 1)) and codec.is_valid_prefix(str(bound))
+    assert not codec.is_complete(f"-{bound + 1} |") and codec.is_complete(f"-{bound} |")
+    # the coefficient bound is tight and holds: a constant chunk at +-max_action reaches it, random ones stay inside
+    edge = torch.full((1, 10, 4), tf.MAX_ACTION)
+    edge[..., 1] *= -1
+    assert tf.quantize(edge, 10.0).abs().max() == round(10.0 * math.sqrt(10) * tf.MAX_ACTION) <= bound
+    assert codec.decode(codec.encode(edge)).valid.all()
+    x = (torch.rand(256, 10, 4, generator=torch.Generator().manual_seed(3)) * 2 - 1) * tf.MAX_ACTION
+    assert int(tf.quantize(x, 10.0).abs().max()) <= bound
+    assert codec.decode(codec.encode(0.95 * x)).valid.all()  # inside the range (rounding margin): valid
+    assert not codec.decode(codec.encode(1.5 * x)).valid.any()  # each draws some |a| > max_action
 
 
 # ----------------------------------------------------------------------------------------- interface and errors
