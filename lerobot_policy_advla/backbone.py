@@ -19,7 +19,9 @@ ADVLA touches a backbone through these operations only (so any VLM family can be
                                                         the last is `hidden` itself, after the final norm)
     num_layers                                          the LM's decoder layer count
     lm_logits(hidden (B, L, D), token_ids=None)      -> (B, L, V)       the LM head (or only the K columns of
-                                                                        `token_ids` (K,): (B, L, K))
+                                                                        `token_ids` (K,): (B, L, K), or of the
+                                                                        vocabulary slice `token_ids=slice(a, b)`:
+                                                                        (B, L, b - a), no copy of the head)
     native_image_size                                   the square side fed to the vision tower by default
     framing                                             how the prompt text is framed (`PromptFraming`: BOS)
     lora_target_modules                                 regex (relative to the backbone) of LoRA's default targets
@@ -136,8 +138,10 @@ class VLMBackbone(Protocol):
         use_cache: bool = False,
     ) -> tuple[Tensor, object, tuple[Tensor, ...]]: ...
 
-    def lm_logits(self, hidden: Tensor, token_ids: Tensor | None = None) -> Tensor:
-        """(..., D) -> (..., V) logits; with `token_ids` (K,), only those K columns, in that order."""
+    def lm_logits(self, hidden: Tensor, token_ids: Tensor | slice | None = None) -> Tensor:
+        """(..., D) -> (..., V) logits; with `token_ids` (K,), only those K columns, in that order; with a slice
+        `slice(a, b)` of the vocabulary, columns a..b-1 (the full head's, exactly: the verify pass's chunked
+        full-vocabulary score, `verifier.chunked_target_logprobs`, is built on it)."""
         ...
 
     def vision_parameters(self) -> list[nn.Parameter]: ...
@@ -303,11 +307,12 @@ class HFBackbone(nn.Module):
                                f"num_hidden_layers={self.num_layers} (+ the embeddings).")
         return out.last_hidden_state, out.past_key_values, layers
 
-    def lm_logits(self, hidden: Tensor, token_ids: Tensor | None = None) -> Tensor:
+    def lm_logits(self, hidden: Tensor, token_ids: Tensor | slice | None = None) -> Tensor:
         head = self.lm_head
         if token_ids is None:
             return head(hidden)  # (B, L, V)
-        # only K rows of the head: constrained decoding compares K grammar tokens of a vocabulary of up to ~250k
+        # only K rows of the head: constrained decoding compares K grammar tokens of a vocabulary of up to ~250k;
+        # a slice takes a view of the head's rows (the chunked full-vocabulary verify score), an id tensor a copy
         return nn.functional.linear(hidden, head.weight[token_ids], None if head.bias is None else head.bias[token_ids])
 
     def vision_parameters(self) -> list[nn.Parameter]:

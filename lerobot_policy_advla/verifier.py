@@ -7,10 +7,15 @@ the mean log-probability of its valid tokens; perplexity = exp(-score). Lower pe
 Convention: the logits that predict action token j are those of position j - 1; the first action token is
 predicted by the logits of the last prefix position (`first_logits`), so a verify pass over a cached prefix
 needs that one extra row.
+
+The full-vocabulary score never needs the (N, V) logits at once: log p(target) = logit[target] - logsumexp(logits)
+is computed a block of rows and a slice of the vocabulary at a time (`chunked_target_logprobs`), the logsumexp of
+a row being the logsumexp of its slices' logsumexps (the same quantity; only the rounding differs).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -36,10 +41,69 @@ def token_logprobs(first_logits: Tensor, logits: Tensor, targets: Tensor, first_
     T = targets.shape[1]
     rest = logits[:, : T - 1].float()  # (N, T-1, V)
     tail = torch.log_softmax(rest, dim=-1).gather(-1, targets[:, 1:, None]).squeeze(-1)  # (N, T-1)
+    head = first_token_logprobs(first_logits, targets[:, 0], first_rows)  # (N,)
+    return torch.cat([head[:, None], tail], dim=1)  # (N, T)
+
+
+def first_token_logprobs(first_logits: Tensor, targets: Tensor, first_rows: Tensor | None = None) -> Tensor:
+    """log p(first action token | prefix): first_logits (N, V), or (B, V) with `first_rows` (N,) naming each
+    target's row; targets (N,) -> (N,) float32 (no (N, V) copy of shared rows is made)."""
     first = first_logits.float()
     rows = torch.arange(targets.shape[0], device=targets.device) if first_rows is None else first_rows
-    head = first[rows, targets[:, 0]] - torch.logsumexp(first, dim=-1)[rows]  # (N,)
-    return torch.cat([head[:, None], tail], dim=1)  # (N, T)
+    return first[rows, targets] - torch.logsumexp(first, dim=-1)[rows]  # (N,)
+
+
+# head(hidden (n, D), columns: slice) -> (n, len(columns)) logits of those vocabulary columns
+HeadSlice = Callable[[Tensor, slice], Tensor]
+
+
+def logit_block_shape(n_rows: int, vocab_size: int, max_bytes: int, min_cols: int = 512) -> tuple[int, int]:
+    """(rows, cols) of the float32 logits blocks `chunked_target_logprobs` works on: rows * cols * 4 <= max_bytes
+    (one row and one column at the least), as many rows as leave `min_cols` columns (each row block reads the
+    whole LM head once: fewer row blocks, fewer passes over it), then as many columns as fit. rows <= n_rows,
+    cols <= vocab_size.
+    """
+    cells = max(1, max_bytes // 4)
+    rows = max(1, min(n_rows, cells // min(min_cols, vocab_size)))
+    cols = max(1, min(vocab_size, cells // rows))
+    return rows, cols
+
+
+def chunked_target_logprobs(hidden: Tensor, targets: Tensor, head: HeadSlice, vocab_size: int, *, rows: int,
+                            cols: int) -> Tensor:
+    """log_softmax(head(hidden))[target] of every row over the full vocabulary, without the (N, V) logits.
+
+    Args:
+        hidden: (N, D) final hidden states (only the positions to score: nothing is computed for any other).
+        targets: (N,) token ids in [0, vocab_size).
+        head: the LM head restricted to a slice of the vocabulary (`HeadSlice`; `VLMBackbone.lm_logits` with
+            `token_ids=slice`), its columns being those of the full head's (n, vocab_size) logits.
+        vocab_size: V, the width of the full head's logits (the softmax runs over all of it).
+        rows, cols: the block shape (`logit_block_shape`): no logits tensor larger than (rows, cols) is made.
+    Returns:
+        (N,) float32: logit[target] - logsumexp(logits), the same value as log_softmax + gather up to rounding.
+    """
+    if targets.numel() and bool(((targets < 0) | (targets >= vocab_size)).any()):
+        raise ValueError(f"target token ids must be in [0, {vocab_size}) (the LM head's width).")
+    out = torch.empty(targets.shape[0], dtype=torch.float32, device=hidden.device)  # (N,)
+    for r0 in range(0, targets.shape[0], rows):
+        r1 = min(r0 + rows, targets.shape[0])
+        out[r0:r1] = _row_block_logprobs(hidden[r0:r1], targets[r0:r1], head, vocab_size, cols)
+    return out
+
+
+def _row_block_logprobs(hidden: Tensor, targets: Tensor, head: HeadSlice, vocab_size: int, cols: int) -> Tensor:
+    """One block of rows, the vocabulary `cols` columns at a time: hidden (n, D), targets (n,) -> (n,) float32."""
+    slice_lse = []  # per vocabulary slice: (n,) logsumexp over its columns
+    target_logit = torch.zeros(targets.shape[0], dtype=torch.float32, device=hidden.device)  # (n,)
+    for v0 in range(0, vocab_size, cols):
+        v1 = min(v0 + cols, vocab_size)
+        logits = head(hidden, slice(v0, v1)).float()  # (n, v1 - v0)
+        slice_lse.append(torch.logsumexp(logits, dim=-1))
+        inside = (targets >= v0) & (targets < v1)  # (n,) the rows whose target is in this slice
+        picked = logits.gather(1, (targets - v0).clamp(0, v1 - v0 - 1)[:, None]).squeeze(1)  # (n,)
+        target_logit = torch.where(inside, picked, target_logit)
+    return target_logit - torch.logsumexp(torch.stack(slice_lse, dim=-1), dim=-1)  # (n,)
 
 
 def sequence_scores(logprobs: Tensor, mask: Tensor, reduction: str = "mean") -> Tensor:

@@ -10,10 +10,11 @@ import pytest
 import torch
 from helpers import ACTION_DIM, raw_batch, tiny_config
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from tolerance import assert_close_to_signal
 
 from lerobot_policy_advla import make_advla_pre_post_processors
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
-from lerobot_policy_advla.verifier import sequence_scores
+from lerobot_policy_advla.verifier import chunked_target_logprobs, logit_block_shape, sequence_scores
 
 ATOL = 1e-4
 
@@ -190,3 +191,49 @@ def test_draft_mean_and_verified_mean_average_the_right_drafts(sharp):
     worst2 = scores.argsort(1)[:, :2]
     other = torch.stack([drafts[b, worst2[b]].mean(0) for b in range(2)])
     assert (other - expected).abs().max() > 0.1
+
+
+# ---- the full-vocabulary score without the (N, V) logits -----------------------------------------------------
+
+EXACT_RTOL = 1e-5  # chunked vs materialized log-softmax, relative to the largest |log p| compared (rounding only)
+
+
+@pytest.mark.parametrize("rows", [1, 7, 13, 20])  # N = 13: one row at a time, uneven blocks, all rows, more than N
+@pytest.mark.parametrize("cols", [1, 7, 101, 150])  # V = 101: the same for the vocabulary slices
+def test_chunked_target_logprobs_equal_the_materialized_log_softmax(rows, cols):
+    g = torch.Generator().manual_seed(0)
+    N, D, V = 13, 16, 101
+    hidden = torch.randn(N, D, generator=g)
+    weight, bias = 2.0 * torch.randn(V, D, generator=g), torch.randn(V, generator=g)  # logits' std ~ 8 nats
+    logits = hidden @ weight.T + bias  # (N, V)
+    targets = torch.randint(0, V, (N,), generator=g)
+    targets[:4] = logits[:4].argmax(-1)  # likely tokens (log p near 0) next to unlikely ones
+    targets[4], targets[5] = V - 1, 0  # the vocabulary's two ends
+    want = torch.log_softmax(logits, -1).gather(-1, targets[:, None]).squeeze(-1)  # (N,)
+    assert want[:4].min() > -2 and want.min() < -10  # far from uniform (-log V = -4.6)
+    seen = []
+
+    def head(h, columns):  # (n, D) -> (n, |columns|), recording each block's shape
+        seen.append((h.shape[0], columns.stop - columns.start))
+        return torch.nn.functional.linear(h, weight[columns], bias[columns])
+
+    got = chunked_target_logprobs(hidden, targets, head, V, rows=rows, cols=cols)
+    assert_close_to_signal(got, want, f"rows={rows}, cols={cols}", rtol=EXACT_RTOL, scale=want.abs().max())
+    assert max(r for r, _ in seen) == min(rows, N) and max(c for _, c in seen) == min(cols, V)
+    assert sum(r * c for r, c in seen) == N * V  # every logit once, none twice
+
+
+def test_chunked_target_logprobs_refuse_ids_outside_the_head():
+    head = lambda h, columns: h[:, : columns.stop - columns.start]  # noqa: E731
+    with pytest.raises(ValueError, match=r"in \[0, 4\)"):
+        chunked_target_logprobs(torch.zeros(2, 4), torch.tensor([1, 4]), head, 4, rows=2, cols=4)
+
+
+@pytest.mark.parametrize("n, vocab, budget", [(480, 49156, 2**21), (7680, 49156, 2**21), (3, 49156, 2**21),
+                                              (480, 260, 2**21), (480, 49156, 2**26), (5, 49156, 100)])
+def test_logit_block_shape_stays_within_its_budget(n, vocab, budget):
+    rows, cols = logit_block_shape(n, vocab, budget)
+    assert 1 <= rows <= n and 1 <= cols <= vocab
+    assert rows * cols * 4 <= max(budget, 4)  # one logit at the least
+    assert rows == n or rows == 1 or cols >= 512  # rows come first: each row block is one more pass over the head
+
