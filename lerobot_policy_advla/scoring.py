@@ -19,7 +19,13 @@ from torch import Tensor
 from . import flow_matching as fm
 from .backbone import expand_cache
 from .structures import Prefix
-from .verifier import sequence_scores, token_logprobs
+from .verifier import chunked_target_logprobs, first_token_logprobs, logit_block_shape, sequence_scores, token_logprobs
+
+# The most bytes of float32 logits the full-vocabulary verify score holds at once (one block; `logsumexp` adds a
+# temporary of the same size): small on CPU, where a block that stays in cache is also the fastest, larger on an
+# accelerator, where each block is a few kernel launches.
+VERIFY_BLOCK_BYTES = {"cpu": 2 * 2**20}
+VERIFY_BLOCK_BYTES_ACCELERATOR = 64 * 2**20
 
 
 def pad_sequences(seqs: list[list[int]], pad_id: int, *, side: str, device) -> tuple[Tensor, Tensor]:
@@ -102,6 +108,8 @@ class Scoring:
         The M drafts of a sample share its last prompt position's logits (`first_rows`, no copy). With
         `grammar_only`, the softmax runs over the codec grammar's K tokens only (`grammar_vocab`): probability
         the LM puts on tokens the grammar forbids is ignored, and the head is applied to K rows instead of V.
+        Without it (the full vocabulary), the LM head runs on the real (mask True) positions only, in blocks of
+        logits of at most `VERIFY_BLOCK_BYTES` (`full_vocab_logprobs`): no (B*M, T-1, V) tensor is made.
         Padded positions (mask False) hold meaningless values; reduce with `verifier.sequence_scores`.
         """
         repeats = ids.shape[0] // prefix.pad_mask.shape[0]
@@ -111,11 +119,32 @@ class Scoring:
         hidden, _ = self.backbone.run_lm(self.backbone.embed_tokens(ids), attn, pos, past_key_values=cache, use_cache=True)
         rows = torch.arange(ids.shape[0], device=ids.device) // repeats  # draft n belongs to sample n // M
         if not grammar_only:
-            logits = self.backbone.lm_logits(hidden[:, :-1])  # (B*M, T-1, V): row j predicts ids[:, j+1]
-            return token_logprobs(prefix.last_logits, logits, ids, first_rows=rows)
+            first = first_token_logprobs(prefix.last_logits, ids[:, 0], rows)  # (B*M,)
+            # hidden row j predicts ids[:, j+1]; it is scored where that token is real
+            V = prefix.last_logits.shape[-1]  # the full head's width
+            rest = self.full_vocab_logprobs(hidden[:, :-1], ids[:, 1:], mask[:, 1:].bool(), V)  # (B*M, T-1)
+            return torch.cat([first[:, None], rest], dim=1)  # (B*M, T)
         grammar = self.grammar_token_ids(ids.device)  # (K,)
         logits = self.backbone.lm_logits(hidden[:, :-1], token_ids=grammar)  # (B*M, T-1, K)
         return token_logprobs(prefix.last_logits[:, grammar], logits, self.grammar_positions(ids, mask), first_rows=rows)
+
+    def full_vocab_logprobs(self, hidden: Tensor, targets: Tensor, real: Tensor, vocab_size: int) -> Tensor:
+        """log p(target) over the full vocabulary where `real`: hidden (N, L, D), targets and real (N, L) -> (N, L)
+        float32, 0 where `real` is False (no logits are computed there).
+
+        vocab_size: the width of the full head's logits (the prefix's `last_logits`). The head runs through
+        `backbone.lm_logits(..., token_ids=slice)` in blocks of at most `VERIFY_BLOCK_BYTES` of logits
+        (`verifier.chunked_target_logprobs`).
+        """
+        out = torch.zeros(targets.shape, dtype=torch.float32, device=targets.device)  # (N, L)
+        picked = hidden[real]  # (n, D): the real positions only
+        if picked.shape[0] == 0:
+            return out
+        budget = VERIFY_BLOCK_BYTES.get(hidden.device.type, VERIFY_BLOCK_BYTES_ACCELERATOR)
+        rows, cols = logit_block_shape(picked.shape[0], vocab_size, budget)
+        head = lambda h, columns: self.backbone.lm_logits(h, token_ids=columns)  # noqa: E731  (n, D) -> (n, |columns|)
+        out[real] = chunked_target_logprobs(picked, targets[real], head, vocab_size, rows=rows, cols=cols)
+        return out
 
     def score_drafts(self, prefix: Prefix, drafts: Tensor) -> tuple[Tensor, Tensor | None]:
         """The selection score of every draft (B, M, H, A) -> (B, M) (higher = executed), and the head's part.

@@ -172,3 +172,28 @@ def randomize_expert(expert, std=0.2, seed=0):
         for layer in zero_init:
             for p in (layer.weight, layer.bias):
                 p.copy_(torch.randn(p.shape, generator=g) * std)
+
+
+def peak_cpu_alloc_mib(fn):
+    """(fn(), the peak of CPU tensor memory fn() held above what was allocated when it started, in MiB).
+
+    Exact for torch's CPU allocator: torch.profiler (`profile_memory=True`) records every allocation and free with
+    its size and time; their running sum in time order peaks at the answer. Memory outside that allocator (BLAS
+    scratch, Python objects) is not counted. tracemalloc sees none of torch's CPU tensors.
+    """
+    from torch._C._profiler import _EventType
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        out = fn()
+    sizes, stack = [], list(prof.profiler.kineto_results.experimental_event_tree())
+    while stack:
+        event = stack.pop()
+        stack.extend(event.children)
+        if event.tag == _EventType.Allocation and event.extra_fields.device.type == "cpu":
+            sizes.append((event.start_time_ns, event.extra_fields.alloc_size))
+    live = peak = 0
+    for _, size in sorted(sizes, key=lambda e: e[0]):  # time order
+        live += size
+        peak = max(peak, live)
+    return out, peak / 2**20

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import ACTION_DIM, raw_batch, tiny_config
+from helpers import ACTION_DIM, peak_cpu_alloc_mib, raw_batch, tiny_config
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from tolerance import assert_close_to_signal
 
-from lerobot_policy_advla import make_advla_pre_post_processors
+from lerobot_policy_advla import backbone as backbone_module
+from lerobot_policy_advla import make_advla_pre_post_processors, scoring
 from lerobot_policy_advla.modeling_advla import ADVLAPolicy
-from lerobot_policy_advla.verifier import chunked_target_logprobs, logit_block_shape, sequence_scores
+from lerobot_policy_advla.verifier import chunked_target_logprobs, logit_block_shape, sequence_scores, token_logprobs
 
 ATOL = 1e-4
 
@@ -237,3 +238,85 @@ def test_logit_block_shape_stays_within_its_budget(n, vocab, budget):
     assert rows * cols * 4 <= max(budget, 4)  # one logit at the least
     assert rows == n or rows == 1 or cols >= 512  # rows come first: each row block is one more pass over the head
 
+
+def _spy(monkeypatch, backbone):
+    """Record run_lm's hidden states and the (rows, columns) of every lm_logits output."""
+    hidden, blocks = [], []
+    run_lm, lm_logits = backbone.run_lm, backbone.lm_logits
+
+    def spy_run_lm(*args, **kwargs):
+        out = run_lm(*args, **kwargs)
+        hidden.append(out[0])
+        return out
+
+    def spy_lm_logits(h, token_ids=None):
+        out = lm_logits(h, token_ids=token_ids)
+        blocks.append(tuple(out.shape))
+        return out
+
+    monkeypatch.setattr(backbone, "run_lm", spy_run_lm)
+    monkeypatch.setattr(backbone, "lm_logits", spy_lm_logits)
+    return hidden, blocks, lm_logits
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("block", [None, (7, 37)])  # the default budget; 7 rows x 37 columns (uneven everywhere)
+def test_full_vocab_logprobs_equal_the_materialized_ones_and_skip_padding(sharp, monkeypatch, block):
+    policy, _, _, prefix, drafts = sharp
+    model = policy.model
+    B, M = drafts.shape[:2]
+    texts = model.codec.encode(drafts.reshape(B * M, *drafts.shape[2:]))
+    texts[1], texts[4] = texts[1][: len(texts[1]) // 2], texts[4][:3]  # shorter rows: right padding
+    ids, mask = model.tokenize_action_text(texts, "cpu")  # (B*M, T)
+    mask[5] = False  # a dropped (overlong) text: not one real position
+    if block is not None:
+        monkeypatch.setattr(scoring, "logit_block_shape", lambda n, vocab, budget: block)
+    hidden, blocks, lm_logits = _spy(monkeypatch, model.backbone)
+    got = model.action_token_logprobs(prefix, ids, mask)  # (B*M, T)
+    rows = torch.arange(B * M) // M
+    want = token_logprobs(prefix.last_logits, lm_logits(hidden[0][:, :-1]), ids, first_rows=rows)  # materialized
+    assert got.shape == want.shape and got.dtype == torch.float32
+    assert_close_to_signal(got[mask], want[mask], "real positions", rtol=EXACT_RTOL, scale=want[mask].abs().max())
+    assert float(want[mask].max() - want[mask].min()) > 3  # far from uniform: log p spans nats (sharp head)
+    assert bool((got[:, 1:][~mask[:, 1:]] == 0).all())  # padded positions: 0, not computed
+    assert_close_to_signal(sequence_scores(got, mask), sequence_scores(want, mask), "scores", rtol=EXACT_RTOL,
+                           scale=sequence_scores(want, mask)[:5].abs().max())
+    V = prefix.last_logits.shape[-1]
+    assert sum(r * c for r, c in blocks) == int(mask[:, 1:].sum()) * V  # the head ran on the real positions only
+    budget = scoring.VERIFY_BLOCK_BYTES["cpu"] // 4
+    assert max(r * c for r, c in blocks) <= (block[0] * block[1] if block else budget)
+
+
+@torch.no_grad()
+def test_full_vocab_verify_at_m8_holds_a_few_mib_on_a_49k_vocabulary(monkeypatch):
+    """The tiny backbone with SmolVLM's 49,156-token vocabulary (the latency benchmark's), M = 8 drafts: the verify
+    pass holds at most 10 MiB of CPU tensors at its peak, where the materialized logits alone are N * V * 4 bytes
+    (and the profiler sees them: the check can fail)."""
+    V = 49156
+    tiny_vlm_config = backbone_module.tiny_vlm_config
+    monkeypatch.setattr(backbone_module, "tiny_vlm_config", lambda spec, _, special: tiny_vlm_config(spec, V, special))
+    torch.manual_seed(0)
+    cfg = tiny_config(tiny_hidden_size=128)  # ADVLAConfig's tiny width
+    policy = ADVLAPolicy(cfg).eval()
+    model = policy.model
+    assert model.backbone.vocab_size == V
+    pre, _ = make_advla_pre_post_processors(cfg, dataset_stats=None)
+    prefix = model.prefill(*policy.prepare_inputs(pre(raw_batch(1, cfg.chunk_size, seed=1))))
+    drafts = model.draft(prefix, 8, noise=torch.randn(1, 8, cfg.chunk_size, ACTION_DIM,
+                                                      generator=torch.Generator().manual_seed(2)))
+    ids, mask = model.tokenize_action_text(model.codec.encode(drafts[0]), "cpu")  # (8, T)
+    hidden, _, lm_logits = _spy(monkeypatch, model.backbone)
+    model.score_action_ids(prefix, ids, mask)  # warm-up (and the hidden states for the reference)
+    scores, chunked_mib = peak_cpu_alloc_mib(lambda: model.score_action_ids(prefix, ids, mask))
+    rows = torch.zeros(8, dtype=torch.long)
+
+    def materialized():
+        return sequence_scores(token_logprobs(prefix.last_logits, lm_logits(hidden[0][:, :-1]), ids, first_rows=rows),
+                               mask)
+
+    want, materialized_mib = peak_cpu_alloc_mib(materialized)
+    logits_mib = ids.shape[0] * (ids.shape[1] - 1) * V * 4 / 2**20
+    assert ids.shape[1] > 20 and materialized_mib >= logits_mib > 50, (ids.shape, materialized_mib)
+    assert chunked_mib <= 10, f"verify at M=8 held {chunked_mib:.1f} MiB (materialized: {materialized_mib:.0f} MiB)"
+    assert_close_to_signal(scores, want, "scores", rtol=EXACT_RTOL)
+    print(f"T={ids.shape[1]}: chunked verify peak {chunked_mib:.2f} MiB, materialized {materialized_mib:.1f} MiB")
