@@ -20,6 +20,11 @@ What is timed (batch 1, one chunk per call, warm-up rounds first, then `--reps` 
 - the verify compute floor: a bare language-model forward over the same (M, T) action tokens on a prefix cache
   already expanded to M rows: `backbone.run_lm` then the LM head over the scored positions (`lm_forward_floor`;
   no cache expansion, no log-softmax, no gather). `verify_floor` is the body alone (no LM head), as a detail.
+  The floor's head materializes the (M, T-1, V) logits of every position, padded ones included; the verify pass
+  (`verify_score=mean`) applies the head to the real positions only, in blocks of a few MiB
+  (`Scoring.full_vocab_logprobs`), so `verify / lm_forward_floor` may come out below 1.
+- peak extra memory of every row (CPU: a separate probe process, `common.memory_probe`; CUDA: in-process): the
+  `adv` rows' is that of the whole call, the chunked verify pass included.
 
 Random-init caveat: an untrained expert returns its input noise and an untrained LM decodes arbitrary text. So
 without --checkpoint the drafts are fed smooth random chunks (`smooth_noise`: what trained drafts look like, so
