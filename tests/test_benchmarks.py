@@ -350,6 +350,104 @@ def test_sim_success_smoke(metaworld_checkpoint, tmp_path):
     assert check["renderer"] == "fast" and check["mean_abs_diff_255"] < 5  # fast frames ~ default frames
 
 
+# ---- held-out accuracy ---------------------------------------------------------------------------------------
+
+HELDOUT_SMOKE = [
+    "--datasets", "two_targets", "--episodes", "two_targets=4", "--held-out", "two_targets=2", "--steps", "4",
+    "--log-freq", "1", "--batch-size", "2", "--seeds", "1000", "--max-frames", "8", "--eval-batch-size", "8",
+    "--num-drafts", "2", "--image-size", "32", "--chunk-size", "4", "--backbone", "tiny_hidden_size=32",
+    "--backbone", "tiny_num_layers=1", "--backbone", "tiny_num_heads=2", "--backbone", "tiny_vision_hidden_size=32",
+    "--backbone", "tiny_vision_layers=1",
+    "--advla-flags", "--policy.expert_hidden_size=32 --policy.expert_num_layers=1 --policy.expert_num_heads=2",
+]
+
+
+def _heldout(tmp_path: Path, *extra: str) -> dict:
+    import heldout_accuracy
+
+    heldout_accuracy.main([*HELDOUT_SMOKE, "--out", str(tmp_path / "work"), "--results", str(tmp_path / "res"),
+                           *extra])
+    return _read(tmp_path / "res")
+
+
+def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
+    """Both policies trained by LeRobot's lerobot-train (its main(), in process: the same code and arguments as the
+    CLI) on 2 train episodes of the two-target set, evaluated on its 2 held-out ones. Checks the JSON's structure,
+    that every paired difference is ADVLA minus SmolVLA frame by frame (from the arms' own per-frame JSON), that a
+    rerun retrains nothing, and that the sensitivity diagnostic reads 0 for an input the policy provably ignores
+    (the state zeroed before every prediction, the arms re-evaluated from their checkpoints)."""
+    import numpy as np
+
+    import heldout_accuracy
+
+    res = _heldout(tmp_path, "--in-process")
+    assert (tmp_path / "res.png").stat().st_size > 10_000
+    _check_machine(res["machine"])
+    assert res["machine"]["lerobot"] and res["machine"]["cpu"] and isinstance(res["clean_tree"], bool)
+    assert res["commit"] == res["machine"]["git_commit"]
+    d = res["datasets"]["two_targets"]
+    facts = d["facts"]
+    assert facts["train_episodes"] == [0, 1] and facts["heldout_episodes"] == [2, 3]
+    assert d["heldout_episodes_evaluated"] == [2, 3] and d["frames"] == 8
+    arms = {a["policy"]: a for a in (json.loads((Path(r["dir"]) / "arm.json").read_text())
+                                     for r in res["arms"].values())}
+    assert set(arms) == {"advla", "smolvla"} and not any(r["reused"] for r in res["arms"].values())
+    for a in arms.values():
+        assert f"--seed=1000" in a["train"]["command"] and "--steps=4" in a["train"]["command"]
+        assert a["frames"] == arms["smolvla"]["frames"] and len(a["frames"]) == 8
+    selection = arms["advla"]["selection"]
+    expected_rows = {"advla diffusion", f"advla adv ({selection})", "advla draft_mean", "smolvla sample",
+                     "smolvla sample (another noise)", "no motion: zero displacement",
+                     "best constant (train mean action)"}
+    assert set(d["rows"]) == expected_rows
+    base = np.asarray(arms["smolvla"]["mse"]["sample"])
+    for label, mode in (("advla diffusion", "diffusion"), (f"advla adv ({selection})", "adv"),
+                        ("advla draft_mean", "draft_mean")):
+        row = d["rows"][label]
+        diff = np.asarray(arms["advla"]["mse"][mode]) - base
+        np.testing.assert_allclose(row["per_frame"], diff, rtol=0, atol=1e-12)
+        assert row["minus_smolvla"] == pytest.approx(diff.mean()) and row["mse"] == pytest.approx(row["mse_per_seed"][0])
+        lo, hi = row["ci95_episodes"]
+        assert lo <= row["minus_smolvla"] <= hi
+        assert d["per_seed"][label]["1000"]["minus_smolvla"] == pytest.approx(diff.mean())
+    assert d["rows"]["smolvla sample"]["minus_smolvla"] == 0
+    for name, row in d["rows"].items():
+        assert row["mse"] >= 0 and len(row["per_frame"]) == 8, name
+    sens = d["sensitivity"]
+    assert set(sens) == {"advla adv", "advla diffusion", "smolvla sample"}
+    for label, v in sens.items():
+        assert set(v) == {"state", "cameras", "instruction", "spread"}
+        assert v["spread"] > 0 and v["state"] > 0, (label, v)  # noise and the state move every policy's chunk
+    follow = d["follow"]["rates"]
+    assert follow["ground truth"] == {"true": 1.0, "swapped": 1.0}
+    assert all(0 <= r <= 1 for v in follow.values() for r in v.values())
+    assert set(res["cost"]) == {"two_targets/advla/seed1000", "two_targets/smolvla/seed1000"}
+    assert all(c["s_per_step"] > 0 for c in res["cost"].values())
+    md = (tmp_path / "res.md").read_text()
+    assert "| advla draft_mean |" in md and "Instruction following" in md
+
+    def no_training(*a, **kw):
+        raise AssertionError("a finished arm was retrained")
+
+    monkeypatch.setattr(heldout_accuracy, "run_lerobot_train", no_training)
+    again = _heldout(tmp_path, "--in-process")  # every arm reused from its arm.json
+    assert all(r["reused"] for r in again["arms"].values()) and again["arms"].keys() == res["arms"].keys()
+    assert again["datasets"]["two_targets"]["rows"] == d["rows"]
+
+    for r in res["arms"].values():  # re-evaluate from the checkpoints, the state ignored by construction
+        (Path(r["dir"]) / "arm.json").unlink()
+    predict = heldout_accuracy.Predictor.__call__
+
+    def state_blind(self, raw, noise, mode):
+        return predict(self, {**raw, "observation.state": torch.zeros_like(raw["observation.state"])}, noise, mode)
+
+    monkeypatch.setattr(heldout_accuracy.Predictor, "__call__", state_blind)
+    blind = _heldout(tmp_path, "--in-process")["datasets"]["two_targets"]["sensitivity"]
+    for label, v in blind.items():
+        assert v["state"] < 1e-6 * v["spread"], (label, v)  # ~0: the same noise, a state the policy never reads
+        assert v["spread"] > 0
+
+
 # ---- README results ------------------------------------------------------------------------------------------
 
 
