@@ -828,7 +828,7 @@ def run(args) -> dict:
         mean_action = train_mean_action(Path(facts["root"]), facts["train_episodes"])
         datasets[name] = summarize_dataset(name, spec, facts, frames, results, chunk, mean_action)
     bar.close()
-    _, sizes = backbone_sizes(args, 0)
+    sizes = {k: int(v) for k, v in parse_kv(args.backbone).items()}
     return {
         "benchmark": "heldout_accuracy",
         "command": " ".join(["python", "benchmarks/heldout_accuracy.py", *args.argv]),

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 FPS = 10
 COLORS = {"red": (230, 40, 40), "blue": (40, 90, 240), "green": (40, 200, 60), "white": (240, 240, 240)}
@@ -77,7 +78,7 @@ def _write(root: Path, repo_id: str, features: dict, episodes: list[list[dict]],
     if root.exists():
         raise FileExistsError(f"{root} already exists; LeRobotDataset.create needs a new directory")
     ds = LeRobotDataset.create(repo_id=repo_id, fps=FPS, root=root, features=features, use_videos=False)
-    for frames in episodes:
+    for frames in tqdm(episodes, desc=f"write {repo_id}", unit="ep", leave=False):
         for frame in frames:
             ds.add_frame(frame)
         ds.save_episode()
