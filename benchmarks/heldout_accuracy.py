@@ -13,8 +13,9 @@ synthetic sets generated here, deterministic and small):
   seed) is one `lerobot-train` run on the train episodes: the same steps, batch, seed list, lr schedule, chunk
   length, image size and backbone architecture for both policies. SmolVLA is built on a local random-init SmolVLM
   folder of ADVLA's tiny backbone sizes (`common.write_smolvlm_folder`, SmolLM2's tokenizer; all its text layers,
-  its VLM unfrozen like ADVLA's); ADVLA builds from that same folder (`--advla-backbone folder`, the default: the
-  same 49k vocabulary) or from its built-in tiny backbone (`tiny`: same sizes, byte-level vocabulary);
+  its VLM unfrozen like ADVLA's); ADVLA on its built-in tiny backbone (`--advla-backbone tiny`, the default: the
+  same architecture and sizes, a byte-level 260-token vocabulary) or on that very folder (`folder`: also the same
+  49k vocabulary, a 49k-way LM head in ADVLA's AR loss and verify pass);
 - held-out frames: `--max-frames` spread evenly over the held-out episodes (`verifier.load_frames`'s rule);
   ground truth = the recorded chunk (padded steps past an episode's end excluded);
 - per frame, chunk MSE in raw action units (each policy's own postprocessor) of ADVLA's `diffusion` (one draft),
@@ -444,10 +445,13 @@ def load_checkpoint(path: Path):
 
 
 class Predictor:
-    """Raw-unit chunks (B, H, A) of a trained policy for raw batches, noise given per frame.
+    """Raw-unit chunks (B, H, A) of a trained policy for a raw batch and its noise, per mode, from one call.
 
-    ADVLA: `predict_action_chunk` with the config's inference mode / selection set per call (`diffusion` gets the
-    first of the frame's M noises, so it is `adv`'s first draft); SmolVLA: `predict_action_chunk(noise=...)`."""
+    ADVLA: one `ADVLAModel.sample_actions` in `adv` mode (the checkpoint's selection rule) on the M noises of each
+    frame gives `adv` (its pick), `diffusion` (its first draft: what `inference_mode=diffusion` draws from the first
+    noise, drafts being independent given their noise) and `draft_mean` (the mean of its M drafts: exactly
+    `selection=draft_mean`); with adaptive M (fewer drafts than M) the two are drawn by their own calls instead.
+    SmolVLA: `predict_action_chunk(noise=...)`, mode `sample`."""
 
     def __init__(self, checkpoint: Path):
         self.policy, self.pre, self.post = load_checkpoint(checkpoint)
@@ -465,22 +469,31 @@ class Predictor:
     def modes(self) -> tuple[str, ...]:
         return ADVLA_MODES if self.kind == "advla" else ("sample",)
 
+    def _raw(self, chunk: torch.Tensor) -> np.ndarray:
+        return self.post(chunk).float().cpu().numpy()
+
     @torch.no_grad()
-    def __call__(self, raw: dict, noise: torch.Tensor, mode: str) -> np.ndarray:
+    def __call__(self, raw: dict, noise: torch.Tensor) -> dict[str, np.ndarray]:
         batch = self.pre(dict(raw))
         if self.kind != "advla":
             if hasattr(self.policy, "reset"):
                 self.policy.reset()
-            return self.post(self.policy.predict_action_chunk(batch, noise=noise)).float().cpu().numpy()
+            return {"sample": self._raw(self.policy.predict_action_chunk(batch, noise=noise))}
+        model, inputs = self.policy.model, self.policy.prepare_inputs(batch)
+        out = model.sample_actions(*inputs, mode="adv", noise=noise)
+        res = {"adv": self._raw(out.actions)}
+        if out.drafts is not None and out.drafts.shape[1] == self.M:
+            res["diffusion"] = self._raw(out.drafts[:, 0])
+            res["draft_mean"] = self._raw(out.drafts.mean(1))
+            return res
+        res["diffusion"] = self._raw(model.sample_actions(*inputs, mode="diffusion", noise=noise[:, :1]).actions)
         cfg = self.policy.config
-        saved = cfg.inference_mode, cfg.selection
         try:
-            cfg.inference_mode = "diffusion" if mode == "diffusion" else "adv"
-            cfg.selection = "draft_mean" if mode == "draft_mean" else self.selection
-            out = self.policy.predict_action_chunk(batch, noise=noise[:, :1] if mode == "diffusion" else noise)
+            cfg.selection = "draft_mean"
+            res["draft_mean"] = self._raw(model.sample_actions(*inputs, mode="adv", noise=noise).actions)
         finally:
-            cfg.inference_mode, cfg.selection = saved
-        return self.post(out).float().cpu().numpy()
+            cfg.selection = self.selection
+        return res
 
 
 def evaluate_arm(predict, frames: dict, spec, facts: dict, chunk: int, args, desc: str) -> dict:
@@ -508,20 +521,22 @@ def evaluate_arm(predict, frames: dict, spec, facts: dict, chunk: int, args, des
         idx = list(range(s, min(n, s + args.eval_batch_size)))
         raw = take(frames, idx)
         na, nb = noise_a[idx], noise_b[idx]
+        first = predict(raw, na)
+        second = predict(raw, nb)
         for m in predict.modes:
-            preds[m][idx] = predict(raw, na, m)
+            preds[m][idx] = first[m]
         for m in sens_modes:
-            base = preds[m][idx]
-            preds_b[m][idx] = predict(raw, nb, m)
-            moved[m]["spread"][idx] = chunk_sq(preds_b[m][idx], base, valid[idx])
-            for what in INPUTS:
-                sw = swapped(frames, idx, what, cams, spec, chunk)
-                if sw is None:
-                    continue
-                p = predict(sw, na, m)
-                moved[m][what][idx] = chunk_sq(p, base, valid[idx])
+            preds_b[m][idx] = second[m]
+            moved[m]["spread"][idx] = chunk_sq(second[m], first[m], valid[idx])
+        for what in INPUTS:
+            sw = swapped(frames, idx, what, cams, spec, chunk)
+            if sw is None:
+                continue
+            moved_pred = predict(sw, na)  # the same noise: only the input differs
+            for m in sens_modes:
+                moved[m][what][idx] = chunk_sq(moved_pred[m], first[m], valid[idx])
                 if what == "instruction":
-                    swap_pred[m][idx] = p
+                    swap_pred[m][idx] = moved_pred[m]
     mse = {m: chunk_sq(p, gt, valid).tolist() for m, p in preds.items()}
     mse |= {f"{m} (another noise)": chunk_sq(p, gt, valid).tolist() for m, p in preds_b.items()}
     out = {"mse": mse,
@@ -859,9 +874,10 @@ def parse_args(argv=None):
     p.add_argument("--num-drafts", type=int, default=8, help="ADVLA's M")
     p.add_argument("--chunk-size", type=int, default=0, help="0: each dataset's own (MetaWorld 20, synthetic 10)")
     p.add_argument("--image-size", type=int, default=0, help="0: each dataset's own (MetaWorld 128, synthetic 64)")
-    p.add_argument("--advla-backbone", choices=["folder", "tiny"], default="folder",
-                   help="folder: ADVLA builds from SmolVLA's SmolVLM folder (same vocabulary); tiny: its built-in "
-                        "backbone of the same sizes (byte-level tokenizer)")
+    p.add_argument("--advla-backbone", choices=["tiny", "folder"], default="tiny",
+                   help="tiny: ADVLA's built-in backbone, SmolVLA's folder's architecture and sizes with a byte-level "
+                        "vocabulary (260 tokens); folder: SmolVLA's folder itself (SmolLM2's 49k vocabulary: the same "
+                        "embedding table, a 49k-way LM head in ADVLA's AR loss and verify pass, several times slower)")
     p.add_argument("--backbone", action="append", default=[], metavar="tiny_KEY=N",
                    help="a size of the shared tiny backbone, e.g. tiny_hidden_size=64 (repeat)")
     p.add_argument("--advla-flags", type=shlex.split, default=[], help="extra lerobot-train flags of every ADVLA arm")

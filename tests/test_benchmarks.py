@@ -438,8 +438,8 @@ def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
         (Path(r["dir"]) / "arm.json").unlink()
     predict = heldout_accuracy.Predictor.__call__
 
-    def state_blind(self, raw, noise, mode):
-        return predict(self, {**raw, "observation.state": torch.zeros_like(raw["observation.state"])}, noise, mode)
+    def state_blind(self, raw, noise):
+        return predict(self, {**raw, "observation.state": torch.zeros_like(raw["observation.state"])}, noise)
 
     monkeypatch.setattr(heldout_accuracy.Predictor, "__call__", state_blind)
     blind = _heldout(tmp_path, "--in-process")["datasets"]["two_targets"]["sensitivity"]
@@ -450,16 +450,19 @@ def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
 
 @pytest.mark.slow  # ~1-2 min: two lerobot-train subprocesses (each a fresh interpreter)
 def test_heldout_accuracy_lerobot_train_subprocess(smolvlm_tokenizer_json, tmp_path):
-    """The default path: each arm is a `lerobot-train` subprocess; its checkpoint and log are the CLI's, and its
-    key is the in-process run's (the same command), so either kind of run resumes the other."""
+    """The default path: each arm is a `lerobot-train` subprocess (its checkpoint and log are the CLI's); ADVLA on
+    SmolVLA's own SmolVLM folder (`--advla-backbone folder`, the 49k vocabulary) here."""
     import heldout_accuracy
 
-    res = _heldout(tmp_path)
+    res = _heldout(tmp_path, "--advla-backbone", "folder")
+    assert res["setup"]["advla_backbone"] == "folder"
     assert set(res["cost"]) == {"two_targets/advla/seed1000", "two_targets/smolvla/seed1000"}
     for arm_id, r in res["arms"].items():
         arm = json.loads((Path(r["dir"]) / "arm.json").read_text())
         assert arm["train"]["in_process"] is False and arm["train"]["s_per_step"] > 0, arm_id
         assert r["command"].split()[0].endswith("lerobot-train")
+        if "/advla/" in arm_id:
+            assert "--policy.vlm_model_name=" + str(tmp_path / "work" / "backbones") in r["command"]
         assert (Path(arm["checkpoint"]) / "model.safetensors").is_file()
         assert "step:4 " in (Path(r["dir"]) / "train.log").read_text()
     assert heldout_accuracy.EVAL_VERSION >= 1 and res["setup"]["in_process"] is False
