@@ -110,7 +110,8 @@ class Scoring:
         the LM puts on tokens the grammar forbids is ignored, and the head is applied to K rows instead of V.
         Without it (the full vocabulary), the LM head runs on the real (mask True) positions only, in blocks of
         logits of at most `VERIFY_BLOCK_BYTES` (`full_vocab_logprobs`): no (B*M, T-1, V) tensor is made.
-        Padded positions (mask False) hold meaningless values; reduce with `verifier.sequence_scores`.
+        Padded positions (mask False) are 0 on the full-vocabulary path and arbitrary on the grammar path; reduce
+        with `verifier.sequence_scores`, which ignores them.
         """
         repeats = ids.shape[0] // prefix.pad_mask.shape[0]
         cache = expand_cache(prefix.cache, repeats)
