@@ -100,6 +100,7 @@ class ADVLAConfig(PreTrainedConfig):
     expert_num_heads: int = 4
     expert_mlp_ratio: float = 4.0
     expert_context: ExpertContextName = "final"  # final: every block on the final prefix states | layers: per layer
+    state_context: bool = False  # true: + one context token, a Linear of the normalized state (needs a state feature)
     min_period: float = 4e-3  # range of the sinusoidal time embedding
     max_period: float = 4.0
 
@@ -177,7 +178,7 @@ class ADVLAConfig(PreTrainedConfig):
                 f"dtype) or unset. Got {self.dtype!r}. For bf16 mixed-precision training pass "
                 "--accelerator.mixed_precision=bf16."
             )
-        for name in ("gradient_checkpointing", "freeze_vision_encoder", "train_vlm"):
+        for name in ("gradient_checkpointing", "freeze_vision_encoder", "train_vlm", "state_context"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"`{name}` must be true or false. Got {getattr(self, name)!r}.")
         _check_choice("expert_context", self.expert_context, ExpertContextName)
@@ -275,6 +276,14 @@ class ADVLAConfig(PreTrainedConfig):
             raise ValueError(f"ADVLA needs an `action` output feature. Got {sorted(self.output_features)}.")
         if len(self.action_feature.shape) != 1:
             raise ValueError(f"`action` must be a vector feature. Got shape {self.action_feature.shape}.")
+        state = self.robot_state_feature
+        if self.state_context and (state is None or len(state.shape) != 1):
+            got = "none" if state is None else f"shape {state.shape}"
+            raise ValueError(
+                f"`state_context=true` projects the normalized `observation.state` vector into the expert's context, "
+                f"and the policy's state feature is {got}. Train on a dataset with a 1-D `observation.state`, or set "
+                "--policy.state_context=false."
+            )
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

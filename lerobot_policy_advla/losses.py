@@ -50,9 +50,11 @@ class Losses:
         noise: Tensor | None = None,
         time: Tensor | None = None,
         mdm_mask: Tensor | None = None,
+        state: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """L_AR and L_FM (and L_MDM, drafter masked/both) from one VLM forward. actions (B, H, A) normalized;
-        action_is_pad (B, H); mdm_mask (B, H*A) bool, True = [MASK] (None: `md.sample_train_mask`)."""
+        action_is_pad (B, H); mdm_mask (B, H*A) bool, True = [MASK] (None: `md.sample_train_mask`); state (B, S)
+        the normalized state of the expert's state token (`state_context`; None without), as in `prefill`."""
         B = actions.shape[0]
         texts = self.codec.encode(hold_padded_steps(actions, action_is_pad).detach().float().cpu())
         act_ids, act_mask = self.tokenize_action_text(texts, actions.device)  # (B, T)
@@ -71,8 +73,8 @@ class Losses:
         logits = self.backbone.lm_logits(hidden[:, P - 1 : -1])  # (B, T, V)
         ce = nn.functional.cross_entropy(logits.float().transpose(1, 2), act_ids, reduction="none")  # (B, T)
         loss_ar = (ce * act_mask).sum() / act_mask.sum().clamp_min(1)
-        # L_FM: the expert conditioned on the prefix states (f_c, or per-layer; causal: blind to the text)
-        ctx = self.expert.encode_context(self.expert_inputs(hidden, layers, P), prefix_mask)
+        # L_FM: the expert conditioned on the prefix states (f_c, or per-layer; causal: blind to the text) [+ state]
+        ctx = self.expert.encode_context(self.expert_inputs(hidden, layers, P), prefix_mask, state)
         if noise is None:
             noise = torch.randn_like(actions)
         if time is None:

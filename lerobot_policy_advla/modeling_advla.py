@@ -11,6 +11,9 @@
 Training runs one VLM forward over [images][prompt][action text]: the LM head gives L_AR on the action text
 (teacher forcing) and the prefix hidden states f_c condition the flow-matching loss L_FM (with
 `expert_context=layers`, each expert block gets its own VLM layer's prefix states instead, from the same pass).
+With `state_context`, the expert's context also gets one token of the continuous normalized state (`state=`,
+`ADVLAPolicy.prepare_state`), in training and in every draft alike; the verify pass and AR decoding read the
+prompt's state bins only.
 
 The pipeline's stages live in one module each, mixed into `ADVLAModel`: drafting.py (flow / masked drafts,
 RTC, adaptive M), scoring.py (action text, the verify pass), selection.py (the registry of selection rules),
@@ -30,7 +33,7 @@ from dataclasses import replace
 import torch
 from lerobot.policies.chunk import ChunkPolicySpec, ExecutionMode
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
 from .ar_decoding import ARDecoding
@@ -85,6 +88,7 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
             min_period=config.min_period,
             max_period=config.max_period,
             per_block_context=config.expert_context == "layers",
+            state_dim=config.robot_state_feature.shape[0] if config.state_context else None,
         )
         # the masked drafter's head (bins in, bin logits out): built for drafter masked/both, or where the checkpoint
         # being loaded has one (`masked_head`, set by ADVLAPolicy.from_pretrained); None for a flow-only model
@@ -117,7 +121,10 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
         (B, L) bool -> (B, L) long, or (3, B, L) for M-RoPE families. The backbone owns the scheme."""
         return self.backbone.positions(mask, image_sizes)
 
-    def prefill(self, images: list[Tensor], prompt_ids: Tensor, prompt_mask: Tensor) -> Prefix:
+    def prefill(self, images: list[Tensor], prompt_ids: Tensor, prompt_mask: Tensor, *,
+                state: Tensor | None = None) -> Prefix:
+        """One VLM pass over the prefix: its cache, and the expert's context K/V (state (B, S): the normalized
+        state of its token, with `state_context`; None without)."""
         embeds, pad_mask = self.embed_prefix(images, prompt_ids, prompt_mask)
         pos = self.positions(pad_mask, [x.shape[-1] for x in images])
         attn = self.backbone.attention_mask(pad_mask, prefix_length=pad_mask.shape[1])  # prefix-LMs: bidirectional
@@ -127,7 +134,8 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
             pad_mask=pad_mask,
             next_position=next_positions(pos, pad_mask),  # (B,)
             last_logits=self.backbone.lm_logits(hidden[:, -1]),  # (B, V): prompt is left padded
-            context=self.expert.encode_context(self.expert_inputs(hidden, layers, pad_mask.shape[1]), pad_mask),
+            context=self.expert.encode_context(self.expert_inputs(hidden, layers, pad_mask.shape[1]), pad_mask,
+                                               state),
             head_context=None if self.verify_head is None else self.verify_head.encode_context(hidden, pad_mask),
         )
 
@@ -163,6 +171,7 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
         coherence_tail: Tensor | None = None,
+        state: Tensor | None = None,
         **rtc_kwargs,
     ) -> ADVLAOutput:
         """``adv``: draft M chunks, verify them, let the selection rule pick; ``diffusion``: one draft, no verify;
@@ -170,11 +179,13 @@ class ADVLAModel(Drafting, Scoring, ARDecoding, Losses, nn.Module):
 
         noise (B, M, H, A) makes the flow drafts exact; coherence_tail (B, T, A), normalized: the previous
         chunk's unexecuted steps, for rules that read it (`SelectionRule.uses_tail`; None: an episode's first
-        chunk); rtc_kwargs: LeRobot's `inference_delay`, `prev_chunk_left_over`, `execution_horizon`.
+        chunk); state (B, S): the normalized state of the expert's state token (`state_context`, `prefill`), so
+        every draft of every mode sees it; rtc_kwargs: LeRobot's `inference_delay`, `prev_chunk_left_over`,
+        `execution_horizon`.
         """
         c = self.config
         mode = mode or c.inference_mode
-        prefix = self.prefill(images, prompt_ids, prompt_mask)  # 1. one VLM pass: KV cache, f_c, the expert's K/V
+        prefix = self.prefill(images, prompt_ids, prompt_mask, state=state)  # 1. one VLM pass: cache, expert's K/V
         if mode == "ar":
             return self.decode_ar(prefix, noise=noise, generator=generator)
         if mode == "diffusion":
@@ -464,6 +475,22 @@ class ADVLAPolicy(PreTrainedPolicy):
         ids, mask = self._prompt(batch)
         return ModelInputs(self._images(batch), ids, mask)
 
+    def prepare_state(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """The normalized state (B, S) the expert's state token reads (`state_context`): `observation.state` as the
+        preprocessor's normalizer left it (the prompt's state bins come from the same tensor). None when
+        state_context is off (then the state reaches the model only as prompt text). The model checks its shape
+        and values (`expert.check_state`); a batch without the key raises KeyError saying how to fix it.
+        """
+        if not self.config.state_context:
+            return None
+        if OBS_STATE not in batch:
+            raise KeyError(
+                f"state_context=true: the expert reads the normalized `{OBS_STATE}`, and the batch has none (keys: "
+                f"{sorted(batch)}). Run the batch through the ADVLA preprocessor (make_pre_post_processors), which "
+                f"keeps the normalized state, or map the state's key with --rename_map."
+            )
+        return batch[OBS_STATE]
+
     def _images(self, batch: dict[str, Tensor]) -> list[Tensor]:
         size = self.config.image_size or self.model.backbone.native_image_size
         missing = [k for k in self.config.image_features if k not in batch]
@@ -519,7 +546,7 @@ class ADVLAPolicy(PreTrainedPolicy):
         actions = batch[ACTION]
         self._check_actions(actions)
         out = self.model.compute_loss(*self.prepare_inputs(batch), actions, batch.get("action_is_pad"), noise=noise,
-                                      time=time)
+                                      time=time, state=self.prepare_state(batch))
         loss = out["loss_ar"] + self.config.fm_loss_weight * out["loss_fm"]
         if "loss_mdm" in out:  # drafter masked / both: L = L_AR + lambda L_FM + mu L_MDM
             loss = loss + self.config.mdm_loss_weight * out["loss_mdm"]
@@ -560,7 +587,7 @@ class ADVLAPolicy(PreTrainedPolicy):
             coherence_tail = mask_leftover_padding(  # LeRobot's padding rows (its last action repeated) left out
                 self.model.rtc_prefix(prev_chunk_left_over, ids.shape[0], 1, prev_chunk_left_over))
         out = self.model.sample_actions(*inputs, noise=noise, generator=generator,
-                                        coherence_tail=coherence_tail, **rtc)
+                                        coherence_tail=coherence_tail, state=self.prepare_state(batch), **rtc)
         self.last_diagnostics = self.diagnostics(out)
         if from_leftover:
             self.last_diagnostics["coherence_tail"] = "prev_chunk_left_over"

@@ -21,7 +21,7 @@ class Prefix:
     pad_mask: Tensor  # (B, P) bool, True = real token
     next_position: Tensor  # (B,) position id of the first action token (`backbone.continue_positions` from it)
     last_logits: Tensor  # (B, V) logits at the last prefix position (predict the first action token)
-    context: ExpertContext  # the expert's cross-attention K/V of f_c
+    context: ExpertContext  # the expert's cross-attention K/V of f_c (and of the state token, with state_context)
     head_context: ExpertContext | None = None  # the learned verification head's K/V of f_c (verify_head != none)
 
 
