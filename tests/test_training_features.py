@@ -218,8 +218,8 @@ def test_accelerate_ddp_two_cpu_processes_train_and_save(dataset, tmp_path, monk
 
 @pytest.mark.parametrize("overrides", [{}, {"train_vlm": False}, {"freeze_vision_encoder": True},
                                        {"fm_loss_weight": 0.0}, {"expert_context": "layers"},
-                                       {"expert_context": "layers", "drafter": "both"}],
-                         ids=["default", "frozen_vlm", "frozen_vision", "no_fm", "layers", "layers_both"])
+                                       {"expert_context": "layers", "drafter": "both"}, {"state_context": True}],
+                         ids=["default", "frozen_vlm", "frozen_vision", "no_fm", "layers", "layers_both", "state"])
 def test_every_trainable_parameter_gets_a_gradient_and_loss_keys_are_fixed(overrides):
     """What DDP needs from forward: no trainable parameter outside the graph, the same loss keys every call."""
     from lerobot_policy_advla import make_advla_pre_post_processors
