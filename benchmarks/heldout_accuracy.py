@@ -480,17 +480,19 @@ class Predictor:
                 self.policy.reset()
             return {"sample": self._raw(self.policy.predict_action_chunk(batch, noise=noise))}
         model, inputs = self.policy.model, self.policy.prepare_inputs(batch)
-        out = model.sample_actions(*inputs, mode="adv", noise=noise)
+        state = self.policy.prepare_state(batch)  # the expert's state token (state_context; None without)
+        out = model.sample_actions(*inputs, mode="adv", noise=noise, state=state)
         res = {"adv": self._raw(out.actions)}
         if out.drafts is not None and out.drafts.shape[1] == self.M:
             res["diffusion"] = self._raw(out.drafts[:, 0])
             res["draft_mean"] = self._raw(out.drafts.mean(1))
             return res
-        res["diffusion"] = self._raw(model.sample_actions(*inputs, mode="diffusion", noise=noise[:, :1]).actions)
+        res["diffusion"] = self._raw(model.sample_actions(*inputs, mode="diffusion", noise=noise[:, :1],
+                                                          state=state).actions)
         cfg = self.policy.config
         try:
             cfg.selection = "draft_mean"
-            res["draft_mean"] = self._raw(model.sample_actions(*inputs, mode="adv", noise=noise).actions)
+            res["draft_mean"] = self._raw(model.sample_actions(*inputs, mode="adv", noise=noise, state=state).actions)
         finally:
             cfg.selection = self.selection
         return res
