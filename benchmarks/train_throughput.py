@@ -75,7 +75,10 @@ def run(args) -> dict:
                                                       state_dim=args.state_dim, action_dim=args.action_dim)
         common.prepare_folder(setup, Path(tmp))
         raw = setup.features.raw_batch(args.batch_size, chunk_size=args.chunk_size, seed=0)
-        advla, advla_pre = common.build_advla(setup)
+        backbone = {}
+        if args.advla_backbone == "folder" and setup.size == "tiny":  # the SmolVLA baseline's folder, 49k vocab
+            backbone = {"vlm_model_name": str(setup.folder), "load_vlm_weights": False}
+        advla, advla_pre = common.build_advla(setup, **backbone)
         smolvla, smolvla_pre = common.build_smolvla(setup, train_vlm=True)
         policies = {"advla": advla, "smolvla": smolvla}
         batches = {"advla": advla_pre(dict(raw)), "smolvla": smolvla_pre(dict(raw))}
@@ -104,7 +107,7 @@ def run(args) -> dict:
         "benchmark": "train_throughput",
         "command": " ".join(["python", *sys.argv]),
         "machine": info,
-        "setup": {"size": args.size, "device": str(device), "dtype": args.dtype, "batch_size": args.batch_size,
+        "setup": {"size": args.size, "advla_backbone": args.advla_backbone, "device": str(device), "dtype": args.dtype, "batch_size": args.batch_size,
                   "chunk_size": args.chunk_size, "cameras": list(setup.features.camera_keys),
                   "image_size": setup.features.image_size, "reps": args.reps, "warmup": args.warmup},
         "rows": rows,
@@ -143,6 +146,9 @@ def parse_args(argv=None):
     common.add_setup_args(p, reps=10, warmup=2)
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32", help="bfloat16: bf16 autocast")
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--advla-backbone", choices=["tiny", "folder"], default="tiny",
+                   help="size tiny: ADVLA's built-in backbone (byte tokenizer, 260 tokens) or the SmolVLA baseline's "
+                        "local SmolVLM folder of the same sizes (SmolLM2 tokenizer, 49k tokens: the matched one)")
     p.add_argument("--out", type=Path)
     argv = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)

@@ -69,10 +69,7 @@ class Losses:
         else:  # the same forward with the masked block appended behind the text (one 4-D mask)
             hidden, layers, mdm_out = self.masked_block_loss(embeds, prefix_mask, act_mask, actions, action_is_pad, mdm_mask,
                                                      image_sizes=sizes)
-        # L_AR: positions P-1 .. P+T-2 predict the T action tokens (teacher forcing)
-        logits = self.backbone.lm_logits(hidden[:, P - 1 : -1])  # (B, T, V)
-        ce = nn.functional.cross_entropy(logits.float().transpose(1, 2), act_ids, reduction="none")  # (B, T)
-        loss_ar = (ce * act_mask).sum() / act_mask.sum().clamp_min(1)
+        loss_ar, acc = self.ar_loss(hidden[:, P - 1 : -1], act_ids, act_mask)
         # L_FM: the expert conditioned on the prefix states (f_c, or per-layer; causal: blind to the text) [+ state]
         ctx = self.expert.encode_context(self.expert_inputs(hidden, layers, P), prefix_mask, state)
         if noise is None:
@@ -85,12 +82,28 @@ class Losses:
             )
         v = self.expert(fm.interpolate(actions, noise, time), time, ctx)  # (B, H, A)
         loss_fm = fm.masked_mse(v, fm.velocity_target(actions, noise), action_is_pad)
-        with torch.no_grad():
-            acc = ((logits.argmax(-1) == act_ids) & act_mask).sum() / act_mask.sum().clamp_min(1)
         out = {"loss_ar": loss_ar, "loss_fm": loss_fm, "ar_token_acc": acc, "action_text_len": act_mask.sum(1).float().mean()}
         if self.verify_head is not None:
             out.update(self.verify_head_loss(hidden[:, :P], prefix_mask, ctx, actions, action_is_pad))
         return out if self.config.drafter == "flow" else {**out, **mdm_out}
+
+    def ar_loss(self, hidden: Tensor, act_ids: Tensor, act_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """L_AR (mean cross-entropy over the real action-text tokens) and the token accuracy (no grad).
+
+        hidden (B, T, D): the states at positions P-1 .. P+T-2, each predicting the next action token; act_ids,
+        act_mask (B, T). Only the real tokens go through the LM head, as contiguous (N, V) rows: padded positions
+        cost no head rows, and the log-softmax runs over the last axis (a (B, V, T) transposed input made the
+        full-vocabulary softmax and its backward several times slower). The value equals the padded
+        per-position mean up to float summation order.
+        """
+        real = act_mask.bool()  # (B, T)
+        targets = act_ids[real]  # (N,)
+        logits = self.backbone.lm_logits(hidden[real])  # (N, V)
+        n = real.sum().clamp_min(1)
+        loss = nn.functional.cross_entropy(logits.float(), targets, reduction="sum") / n
+        with torch.no_grad():
+            acc = (logits.argmax(-1) == targets).sum() / n
+        return loss, acc
 
     def verify_head_loss(self, f_c: Tensor, prefix_mask: Tensor, ctx: ExpertContext, actions: Tensor,
                          action_is_pad: Tensor | None) -> dict[str, Tensor]:
