@@ -34,13 +34,17 @@ import common  # noqa: E402
 logger = logging.getLogger("train_throughput")
 
 
-def make_step(policy, batch, accelerator):
-    """One `lerobot_train.update_policy` step of `policy` on `batch` (already preprocessed), as a closure."""
+def make_step(policy, batch, accelerator, *, fused: bool | None = None):
+    """One `lerobot_train.update_policy` step of `policy` on `batch` (already preprocessed), as a closure.
+    `fused`: override the preset's AdamW `fused` flag (None: the preset's own)."""
     from lerobot.scripts.lerobot_train import update_policy
     from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
     cfg = policy.config
-    optimizer = cfg.get_optimizer_preset().build([p for p in policy.parameters() if p.requires_grad])
+    preset = cfg.get_optimizer_preset()
+    if fused is not None:
+        preset.fused = fused
+    optimizer = preset.build([p for p in policy.parameters() if p.requires_grad])
     policy, optimizer = accelerator.prepare(policy, optimizer)
     meters = {name: AverageMeter(name, ":.3f") for name in ("loss", "grad_norm", "lr", "update_s")}
     tracker = MetricsTracker(len(batch["task"]), 1000, 10, meters, initial_step=0)
@@ -50,6 +54,66 @@ def make_step(policy, batch, accelerator):
         update_policy(tracker, policy, batch, optimizer, clip, accelerator=accelerator)
 
     return step
+
+
+BREAKDOWN_CATEGORIES = (
+    "LM head over the vocabulary", "log-softmax + cross-entropy", "attention", "other matmuls and convolutions",
+    "dense zero-fills (embedding / head gradients)", "elementwise, copies, the rest", "AdamW",
+)
+
+
+def _phase(event) -> str:
+    """forward | backward (under the autograd engine) | optimizer (under `Optimizer.step` / `zero_grad`)."""
+    parent = event
+    while parent is not None:
+        if parent.name.startswith("Optimizer."):
+            return "optimizer"
+        if parent.name.startswith("autograd::engine::evaluate_function"):
+            return "backward"
+        parent = parent.cpu_parent
+    return "forward"
+
+
+def _category(event, phase: str, vocab: int) -> str:
+    name = event.name
+    if phase == "optimizer":
+        return "AdamW"
+    if "log_softmax" in name or "nll_loss" in name or "cross_entropy" in name:
+        return "log-softmax + cross-entropy"
+    if "scaled_dot_product" in name or "flash_attention" in name:
+        return "attention"
+    if name in ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear", "aten::matmul") or "convolution" in name:
+        shapes = getattr(event, "input_shapes", None) or []
+        if any(vocab in shape for shape in shapes if isinstance(shape, (list, tuple))):
+            return "LM head over the vocabulary"
+        return "other matmuls and convolutions"
+    if name in ("aten::fill_", "aten::zero_"):
+        return "dense zero-fills (embedding / head gradients)"
+    return "elementwise, copies, the rest"
+
+
+def step_breakdown(step, *, steps: int, vocab: int) -> dict:
+    """Where one training step's time goes: torch.profiler over `steps` calls, every aten op's self time put in
+    one (phase, category) cell, in ms per step. Exclusive times, so the cells add up without double counting;
+    `outside_ops_ms` is the profiled wall not spent in any op (Python: the action-text rendering and
+    tokenization, module glue, the profiler's own overhead). `profiled_step_ms` is the wall per step under the
+    profiler (above the unprofiled median)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        wall_ms = (time.perf_counter() - t0) * 1e3 / steps
+    cells: dict[str, dict[str, float]] = {c: {"forward": 0.0, "backward": 0.0, "optimizer": 0.0}
+                                          for c in BREAKDOWN_CATEGORIES}
+    for event in prof.events():
+        if not event.name.startswith("aten::") or event.self_cpu_time_total <= 0:
+            continue
+        phase = _phase(event)
+        cells[_category(event, phase, vocab)][phase] += event.self_cpu_time_total / 1e3 / steps
+    in_ops = sum(sum(v.values()) for v in cells.values())
+    return {"steps": steps, "profiled_step_ms": wall_ms, "cells_ms": cells, "outside_ops_ms": wall_ms - in_ops}
 
 
 def trainable(policy) -> dict:
@@ -78,11 +142,18 @@ def run(args) -> dict:
         backbone = {}
         if args.advla_backbone == "folder" and setup.size == "tiny":  # the SmolVLA baseline's folder, 49k vocab
             backbone = {"vlm_model_name": str(setup.folder), "load_vlm_weights": False}
+        if args.ar_loss_vocab == "grammar":  # L_AR over the codec grammar's K tokens (needs grammar_mean scoring)
+            backbone.update(ar_loss_vocab="grammar", verify_score="grammar_mean")
         advla, advla_pre = common.build_advla(setup, **backbone)
         smolvla, smolvla_pre = common.build_smolvla(setup, train_vlm=True)
         policies = {"advla": advla, "smolvla": smolvla}
         batches = {"advla": advla_pre(dict(raw)), "smolvla": smolvla_pre(dict(raw))}
         steps = {name: make_step(p, batches[name], accelerator) for name, p in policies.items()}
+        if args.smolvla_fused_reference:  # SmolVLA again with ADVLA's optimizer implementation (fused AdamW)
+            policies["smolvla_fused_adamw"], _ = common.build_smolvla(setup, train_vlm=True)
+            batches["smolvla_fused_adamw"] = batches["smolvla"]
+            steps["smolvla_fused_adamw"] = make_step(policies["smolvla_fused_adamw"], batches["smolvla"],
+                                                     accelerator, fused=True)
         if args.memory_probe:
             common.probe_variants(steps, device, args.memory_probe)
             return {}
@@ -90,6 +161,11 @@ def run(args) -> dict:
         t0 = time.perf_counter()
         timings = common.interleaved_timings(steps, reps=args.reps, warmup=args.warmup, device=device)
         timing_s = time.perf_counter() - t0
+        breakdown = {}
+        if args.breakdown_steps and device.type == "cpu":
+            vocab = {n: (p.model.backbone.lm_head if n == "advla" else p.model.vlm_with_expert.vlm.lm_head).weight.shape[0]
+                     for n, p in policies.items()}
+            breakdown = {n: step_breakdown(fn, steps=args.breakdown_steps, vocab=vocab[n]) for n, fn in steps.items()}
         if cpu_memory is not None:
             memory = cpu_memory
         else:
@@ -101,17 +177,22 @@ def run(args) -> dict:
     for name, secs in timings.items():
         summary = common.summarize(secs)
         rows[name] = {"step": summary, "samples_per_s": args.batch_size / (summary["median_ms"] / 1e3),
-                      **sizes[name], **({"memory": memory[name]} if name in memory else {})}
+                      **sizes[name], **({"memory": memory[name]} if name in memory else {}),
+                      **({"breakdown": breakdown[name]} if name in breakdown else {})}
     ratio = rows["advla"]["samples_per_s"] / rows["smolvla"]["samples_per_s"]
+    ratios = {f"advla_over_{n}": rows["advla"]["samples_per_s"] / r["samples_per_s"] for n, r in rows.items()
+              if n != "advla"}
     return {
         "benchmark": "train_throughput",
         "command": " ".join(["python", *sys.argv]),
         "machine": info,
-        "setup": {"size": args.size, "advla_backbone": args.advla_backbone, "device": str(device), "dtype": args.dtype, "batch_size": args.batch_size,
+        "setup": {"size": args.size, "advla_backbone": args.advla_backbone,
+                  "ar_loss_vocab": args.ar_loss_vocab, "device": str(device), "dtype": args.dtype, "batch_size": args.batch_size,
                   "chunk_size": args.chunk_size, "cameras": list(setup.features.camera_keys),
                   "image_size": setup.features.image_size, "reps": args.reps, "warmup": args.warmup},
         "rows": rows,
         "targets": {"advla_over_smolvla_throughput": {"value": ratio, "target": ">= 0.8", "met": ratio >= 0.8}},
+        "ratios": ratios,
         "timing_s": timing_s,
     }
 
@@ -126,6 +207,11 @@ def render_markdown(result: dict) -> str:
     return "\n".join([
         f"# Training throughput: size `{s['size']}`, device `{s['device']}`, {s['dtype']}, batch {s['batch_size']}",
         "",
+        f"ADVLA backbone: `{s.get('advla_backbone', 'tiny')}` ("
+        + ("the SmolVLA baseline's SmolVLM folder: the same 49k tokenizer" if s.get("advla_backbone") == "folder"
+           else "built-in, byte tokenizer of 260 tokens, against SmolVLA's 49k: **tokenizers differ**")
+        + f"); L_AR softmax over `{s.get('ar_loss_vocab', 'full')}`.",
+        "",
         f"Command: `{result['command']}`",
         "",
         f"Machine: {common.machine_line(result['machine'])}; load before timing "
@@ -137,8 +223,31 @@ def render_markdown(result: dict) -> str:
         common.markdown_table(header, table),
         "",
         f"ADVLA / SmolVLA throughput: **{t['value']:.3g}** (target {t['target']}: {'met' if t['met'] else 'not met'}).",
+        *([f"ADVLA / SmolVLA with fused AdamW (the optimizer implementation ADVLA's preset uses; not SmolVLA's "
+           f"stock preset): {result['ratios']['advla_over_smolvla_fused_adamw']:.3g}."]
+          if "advla_over_smolvla_fused_adamw" in result.get("ratios", {}) else []),
         "",
+        *breakdown_markdown(result),
     ])
+
+
+def breakdown_markdown(result: dict) -> list[str]:
+    rows = {n: r["breakdown"] for n, r in result["rows"].items() if "breakdown" in r}
+    if not rows:
+        return []
+    lines = ["## Where a step's time goes (ms per step, torch.profiler, exclusive op times)", "",
+             "Each aten op's self time in one cell: phase (forward, backward under the autograd engine, the AdamW "
+             "step) by kind. 'LM head over the vocabulary': the matmuls with the vocabulary as a dimension. "
+             "'outside ops': Python (the action-text rendering and tokenization, module glue) and the profiler's "
+             "overhead; the profiled step is slower than the unprofiled median above.", ""]
+    for name, b in rows.items():
+        table = [[c, v["forward"], v["backward"], v["optimizer"], sum(v.values())] for c, v in b["cells_ms"].items()
+                 if sum(v.values()) > 0]
+        table.append(["outside ops", "", "", "", b["outside_ops_ms"]])
+        table.append(["**profiled step**", "", "", "", b["profiled_step_ms"]])
+        lines += [f"**{name}** ({b['steps']} profiled steps)", "",
+                  common.markdown_table(["kind", "forward", "backward", "optimizer", "total"], table), ""]
+    return lines
 
 
 def parse_args(argv=None):
@@ -149,6 +258,12 @@ def parse_args(argv=None):
     p.add_argument("--advla-backbone", choices=["tiny", "folder"], default="tiny",
                    help="size tiny: ADVLA's built-in backbone (byte tokenizer, 260 tokens) or the SmolVLA baseline's "
                         "local SmolVLM folder of the same sizes (SmolLM2 tokenizer, 49k tokens: the matched one)")
+    p.add_argument("--ar-loss-vocab", choices=["full", "grammar"], default="full",
+                   help="ADVLA's L_AR softmax: the full vocabulary (default) or the codec grammar's tokens")
+    p.add_argument("--smolvla-fused-reference", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time SmolVLA with fused AdamW (ADVLA's preset's optimizer implementation)")
+    p.add_argument("--breakdown-steps", type=int, default=5,
+                   help="profiled steps per policy for the per-part breakdown (CPU; 0: skip)")
     p.add_argument("--out", type=Path)
     argv = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)

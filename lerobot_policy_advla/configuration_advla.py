@@ -31,6 +31,7 @@ ActionFrame = Literal["absolute", "chunk_relative"]
 Drafter = Literal["flow", "masked", "both"]
 VerifyHead = Literal["none", "value"]
 ExpertContextName = Literal["final", "layers"]
+ArLossVocab = Literal["full", "grammar"]
 
 
 def _check_choice(name: str, value: object, literal: object) -> None:
@@ -118,6 +119,9 @@ class ADVLAConfig(PreTrainedConfig):
 
     # Training
     fm_loss_weight: float = 1.0  # lambda in L = L_AR + lambda L_FM
+    # L_AR's softmax: full (the vocabulary, the paper) | grammar (the codec's K tokens only: the LM head's K rows,
+    # training at the cost of the grammar; such a checkpoint is scored with verify_score=grammar_mean)
+    ar_loss_vocab: ArLossVocab = "full"
     time_sampling_beta_alpha: float = 1.5  # t ~ Beta(alpha, beta) * scale + offset (LeRobot / openpi)
     time_sampling_beta_beta: float = 1.0
     time_sampling_scale: float = 0.999
@@ -130,6 +134,9 @@ class ADVLAConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 1e-10
     optimizer_grad_clip_norm: float = 10.0
+    # torch's fused AdamW (one kernel over all parameters; the same update): on a CPU the default per-tensor loop
+    # is a third of a tiny model's step. None = torch's choice (LeRobot's default)
+    optimizer_fused: bool | None = True
     expert_lr_scale: float = 1.0  # the expert's learning rate = optimizer_lr * this (its own param group)
     scheduler_warmup_steps: int = 1_000
     scheduler_decay_steps: int = 30_000
@@ -172,6 +179,14 @@ class ADVLAConfig(PreTrainedConfig):
         _check_choice("action_codec", self.action_codec, ActionCodecName)
         _check_choice("ar_invalid_fallback", self.ar_invalid_fallback, ArFallback)
         _check_choice("action_frame", self.action_frame, ActionFrame)
+        _check_choice("ar_loss_vocab", self.ar_loss_vocab, ArLossVocab)
+        if self.ar_loss_vocab == "grammar" and self.verify_score != "grammar_mean":
+            raise ValueError(
+                "`ar_loss_vocab='grammar'` trains the LM head's grammar rows only, so the full-vocabulary "
+                f"distribution its verify_score={self.verify_score!r} reads was never trained. Expected "
+                "verify_score='grammar_mean' with it; pass --policy.verify_score=grammar_mean (or "
+                "--policy.ar_loss_vocab=full)."
+            )
         if self.dtype is not None and self.dtype not in VLM_DTYPES:
             raise ValueError(
                 f"`dtype` must be one of {[str(d).removeprefix('torch.') for d in VLM_DTYPES]} (the VLM's parameter "
@@ -292,6 +307,7 @@ class ADVLAConfig(PreTrainedConfig):
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
+            fused=self.optimizer_fused,
         )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:

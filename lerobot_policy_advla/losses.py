@@ -5,7 +5,7 @@
 
 `Losses` is a mixin of `ADVLAModel`: it reads `config`, `backbone`, `expert`, `mdm`, `verify_head`, `codec`,
 `horizon` and `action_dim`, and the model's `embed_prefix`, `positions`, `run_lm_for_expert`, `expert_inputs`,
-`tokenize_action_text` (scoring.py) and the masked drafter's 4-D mask (drafting.py).
+`tokenize_action_text`, `grammar_logits`, `grammar_positions` (scoring.py) and the masked drafter's 4-D mask (drafting.py).
 
 Shape legend: B batch, P prefix tokens, T action-text tokens, N = H*A block tokens, H horizon, A action dim,
 D VLM width, V vocabulary, K bins.
@@ -94,11 +94,17 @@ class Losses:
         act_mask (B, T). Only the real tokens go through the LM head, as contiguous (N, V) rows: padded positions
         cost no head rows, and the log-softmax runs over the last axis (a (B, V, T) transposed input made the
         full-vocabulary softmax and its backward several times slower). The value equals the padded
-        per-position mean up to float summation order.
+        per-position mean up to float summation order. With `ar_loss_vocab="grammar"` the softmax runs over the
+        codec grammar's K tokens (`grammar_logits`; the accuracy is then the argmax among them): the distribution
+        `verify_score="grammar_mean"` and AR decoding read.
         """
         real = act_mask.bool()  # (B, T)
-        targets = act_ids[real]  # (N,)
-        logits = self.backbone.lm_logits(hidden[real])  # (N, V)
+        if self.config.ar_loss_vocab == "grammar":  # the codec's K tokens: K rows of the head
+            targets = self.grammar_positions(act_ids, act_mask)[real]  # (N,) indices into grammar_vocab()
+            logits = self.grammar_logits(hidden[real])  # (N, K)
+        else:
+            targets = act_ids[real]  # (N,)
+            logits = self.backbone.lm_logits(hidden[real])  # (N, V)
         n = real.sum().clamp_min(1)
         loss = nn.functional.cross_entropy(logits.float(), targets, reduction="sum") / n
         with torch.no_grad():

@@ -201,6 +201,30 @@ def test_train_throughput_smoke(smolvlm_tokenizer_json, tmp_path):
         assert 0 < row["trainable_params"] <= row["params"]
     t = res["targets"]["advla_over_smolvla_throughput"]
     assert t["value"] == pytest.approx(res["rows"]["advla"]["samples_per_s"] / res["rows"]["smolvla"]["samples_per_s"])
+    assert "smolvla_fused_adamw" in res["rows"]  # the optimizer-matched reference row
+    for name in ("advla", "smolvla"):  # the breakdown's cells add up to the profiled step (outside ops the rest)
+        b = res["rows"][name]["breakdown"]
+        cells = sum(sum(v.values()) for v in b["cells_ms"].values())
+        assert cells > 0 and cells + b["outside_ops_ms"] == pytest.approx(b["profiled_step_ms"])
+        assert b["cells_ms"]["AdamW"]["optimizer"] > 0 and b["cells_ms"]["AdamW"]["forward"] == 0
+    assert res["rows"]["advla"]["breakdown"]["cells_ms"]["LM head over the vocabulary"]["forward"] > 0
+
+
+def test_train_throughput_grammar_loss_on_the_matched_folder(smolvlm_tokenizer_json, tmp_path):
+    """--advla-backbone folder --ar-loss-vocab grammar: ADVLA on SmolVLA's 49k tokenizer, L_AR over the grammar
+    (the head's vocabulary-wide matmuls vanish from the breakdown)."""
+    import train_throughput
+
+    stem = tmp_path / "tp"
+    train_throughput.main(["--reps", "1", "--warmup", "1", "--batch-size", "2", "--skip-memory", "--advla-backbone",
+                           "folder", "--ar-loss-vocab", "grammar", "--no-smolvla-fused-reference",
+                           "--breakdown-steps", "1", "--out", str(stem)])
+    res = _read(stem)
+    assert res["setup"]["advla_backbone"] == "folder" and res["setup"]["ar_loss_vocab"] == "grammar"
+    assert set(res["rows"]) == {"advla", "smolvla"}
+    cells = res["rows"]["advla"]["breakdown"]["cells_ms"]
+    assert sum(cells["LM head over the vocabulary"].values()) == 0
+    assert "same 49k tokenizer" in (stem.with_suffix(".md")).read_text()
 
 
 # ---- data loading --------------------------------------------------------------------------------------------
