@@ -158,3 +158,59 @@ def test_cheap_rules_are_paired_with_the_executed_draft_and_absent_from_old_repo
     old = VerifierStats(frames=error.shape[0], num_drafts=error.shape[1], perplexity=ppl.tolist(),
                         error=error.tolist(), chosen=chosen.tolist()).summary()
     assert not {"draft_mean_minus_chosen", "one_step_minus_chosen"} & set(old)
+
+
+# ---- adv against diffusion, paired (the demo's informative comparison) -------------------------------------
+
+
+def test_adv_vs_diffusion_interval_resamples_episodes_not_frames():
+    """Bug: a frame bootstrap over correlated frames. Two episodes whose 100 frames each differ by a constant
+    (+1 and -1): the mean is 0 and only two independent units exist, so the interval must span most of
+    [-1, 1]; the frame bootstrap (the mutation, computed beside it) claims a narrow one."""
+    from lerobot_policy_advla.demo.verifier_analysis import adv_vs_diffusion_summary, bootstrap_mean_ci
+
+    n = 100
+    error = torch.zeros(2 * n, 2)
+    error[:n, 0], error[n:, 1] = 2.0, 2.0  # chosen = 0: episode 0 chosen - mean = +1, episode 1 = -1
+    chosen = torch.zeros(2 * n, dtype=torch.long)
+    episodes = torch.tensor([3] * n + [7] * n)
+    d = adv_vs_diffusion_summary(error, chosen, episodes)["adv_minus_diffusion"]
+    diff = error[torch.arange(2 * n), chosen] - error.mean(1)
+    assert d["mean"] == pytest.approx(0.0) and d["episodes"] == 2
+    lo, hi = d["ci95"]
+    assert lo <= -0.9 and hi >= 0.9
+    flo, fhi = bootstrap_mean_ci(diff)
+    assert fhi - flo < 0.4  # what resampling frames would have said
+
+
+def test_adv_vs_diffusion_is_chosen_minus_one_drafts_expected_error():
+    from lerobot_policy_advla.demo.verifier_analysis import VerifierStats
+
+    g = torch.Generator().manual_seed(0)
+    error = torch.rand(40, 4, generator=g)
+    chosen = error.argmin(1)  # a verifier that always picks the best: adv must come out better
+    stats = VerifierStats(frames=40, num_drafts=4, perplexity=torch.rand(40, 4, generator=g).tolist(),
+                          error=error.tolist(), chosen=chosen.tolist(), episodes=[i // 10 for i in range(40)])
+    d = stats.summary()["adv_minus_diffusion"]
+    assert d["mean"] == pytest.approx(float((error.min(1).values - error.mean(1)).mean()), rel=1e-6)
+    assert d["ci95"][1] < 0 and d["episodes"] == 4
+    old = VerifierStats(frames=40, num_drafts=4, perplexity=stats.perplexity, error=stats.error, chosen=stats.chosen)
+    assert "adv_minus_diffusion" not in old.summary()  # a report.json written before the field
+
+
+def test_paired_success_counts_by_eval_seed_and_the_console_line():
+    from lerobot_policy_advla.demo.cli import paired_line, paired_success
+
+    evals = {"adv": {"successes": [True, True, False, False, True]},
+             "diffusion": {"successes": [True, False, True, False, True]}}
+    assert paired_success(evals) == {"both": 2, "only_adv": 1, "only_diffusion": 1, "neither": 1}
+    assert paired_success({"adv": {"successes": [True]}, "diffusion": {"successes": None}}) is None
+    result = {"verifier": {"summary": {"adv_minus_diffusion": {"mean": -0.002, "ci95": [-0.003, -0.001],
+                                                                "episodes": 6}}},
+              "paired_success": paired_success(evals)}
+    line = paired_line(result)
+    assert "-0.0020" in line and "over 6 episodes" in line and "(adv better)" in line and "only adv 1" in line
+    result["verifier"]["summary"]["adv_minus_diffusion"]["ci95"] = [-0.003, 0.001]
+    assert "(no difference resolved)" in paired_line(result)
+    result["verifier"]["summary"]["adv_minus_diffusion"]["episodes"] = 1  # --quick holds out one episode
+    assert "no interval" in paired_line(result)

@@ -226,3 +226,26 @@ def test_video_recording_does_not_print_encoder_banners_per_episode(tmp_path):
     assert "recorded" in quiet
     for marker in ("Svt[", "Starting second pass", "Map:"):
         assert marker not in quiet, f"{marker!r} printed while recording:\n{quiet[-2000:]}"
+
+
+def test_two_workers_write_the_dataset_one_process_writes(recorded, tmp_path):
+    """workers=2 (seeds screened and rendered in two processes, frames written here in seed order) gives the same
+    episodes, seeds, failed seeds and frames, pixel for pixel, as the sequential recorder (the module fixture)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    summary, ds = recorded
+    par = md.record_metaworld_dataset(TASK, tmp_path / "par", n_episodes=2, seed_start=22, max_steps=30,
+                                      image_size=IMAGE_SIZE, frames_after_success=2, progress=False,
+                                      use_videos=False, workers=2)
+    assert (par.seeds, par.failed_seeds, par.episode_lengths) == (summary.seeds, summary.failed_seeds,
+                                                                   summary.episode_lengths)
+    assert par.attempts == summary.attempts == 3  # seeds 22, 23 (fails), 24: the pool's later seeds are not counted
+    pds = LeRobotDataset(par.repo_id, root=tmp_path / "par")
+    assert pds.num_frames == ds.num_frames
+    for i in range(ds.num_frames):
+        a, b = ds[i], pds[i]
+        assert int(a["episode_index"]) == int(b["episode_index"]) and a["task"] == b["task"]
+        for key in (md.IMAGE_KEY, md.STATE_KEY, md.ACTION_KEY):
+            assert torch.equal(a[key], b[key]), (i, key)
+    with pytest.raises(ValueError, match="workers"):
+        md.record_metaworld_dataset(TASK, tmp_path / "bad", n_episodes=1, workers=0, progress=False)

@@ -42,19 +42,22 @@ RUN_TIME_HELP = (
 @dataclass(frozen=True)
 class DemoPlan:
     task: str = "button-press-topdown-v3"
-    episodes: int = 30  # recorded expert episodes (the last `held_out` are not trained on)
-    held_out: int = 2
-    steps: int = 2400
+    episodes: int = 24  # recorded expert episodes (the last `held_out` are not trained on)
+    held_out: int = 6  # enough held-out episodes for the adv - diffusion interval over episodes
+    steps: int = 1000
     batch_size: int = 8
     num_workers: int = 0  # on 2 cores a loader process takes more of the update's CPU than it hides
     eval_episodes: int = 5
-    eval_episode_length: int = 300  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500)
+    eval_episode_length: int = 200  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500; the
+    # expert succeeds in 58-75 steps)
     chunk_size: int = 20
     n_action_steps: int = 10
     num_drafts: int = 8
     lr: float = 3e-4
     image_size: int = 128
     seed: int = 1000
+    record_workers: int = 2  # processes that render the recording (rendering is most of its cost)
+    analysis_frames: int = 256  # held-out frames of the verifier analysis, evenly spread over the held-out episodes
 
     @property
     def train_episodes(self) -> list[int]:
@@ -66,7 +69,7 @@ class DemoPlan:
 
 
 QUICK = DemoPlan(episodes=6, held_out=1, steps=150, eval_episodes=1, eval_episode_length=100, num_drafts=4,
-                 num_workers=0)
+                 num_workers=0, analysis_frames=64)
 
 
 def lerobot_bin(name: str) -> str:
@@ -211,6 +214,37 @@ def _reused_recording(root: Path, plan: DemoPlan) -> dict:
     return rec
 
 
+def paired_success(evals: dict) -> dict | None:
+    """adv and diffusion on the same eval seeds, episode by episode: counts of both / only adv / only diffusion /
+    neither succeeding (None when lerobot-eval gave no per-episode successes)."""
+    a, d = evals.get("adv", {}).get("successes"), evals.get("diffusion", {}).get("successes")
+    if not a or not d or len(a) != len(d):
+        return None
+    pairs = list(zip(map(bool, a), map(bool, d), strict=True))
+    return {"both": sum(x and y for x, y in pairs), "only_adv": sum(x and not y for x, y in pairs),
+            "only_diffusion": sum(y and not x for x, y in pairs), "neither": sum(not (x or y) for x, y in pairs)}
+
+
+def paired_line(result: dict) -> str:
+    """adv vs diffusion in one line: the held-out chunk error difference with its CI over episodes, beside the
+    paired success counts (which cannot separate the modes when both succeed everywhere)."""
+    s = result["verifier"]["summary"]
+    parts = []
+    if "adv_minus_diffusion" in s:
+        d = s["adv_minus_diffusion"]
+        lo, hi = d["ci95"]
+        verdict = ("adv better" if hi < 0 else "diffusion better" if lo > 0 else "no difference resolved")
+        if d["episodes"] < 3:  # resampling one or two episodes gives no interval worth the name
+            verdict = f"only {d['episodes']} held-out episode(s): no interval"
+        parts.append(f"adv - diffusion held-out chunk MSE {d['mean']:+.4f}, 95% CI over {d['episodes']} episodes "
+                     f"[{lo:+.4f}, {hi:+.4f}] ({verdict})")
+    p = result.get("paired_success")
+    if p:
+        parts.append(f"eval episodes, same seeds: both succeed {p['both']}, only adv {p['only_adv']}, only diffusion "
+                     f"{p['only_diffusion']}, neither {p['neither']}")
+    return "; ".join(parts)
+
+
 def what_this_run_shows(result: dict, quick: bool) -> list[str]:
     """The report's opening lines: what the numbers below do and do not show (a quick run's 0% is expected)."""
     from .heldout import describe
@@ -235,6 +269,8 @@ def what_this_run_shows(result: dict, quick: bool) -> list[str]:
     else:
         held = describe(result["heldout"])
         lines += [f"Success over {n} episode(s) per mode (<= {cap} steps): {rates}.", "", f"{held[0].upper()}{held[1:]}."]
+        if paired_line(result):
+            lines += ["", f"adv against diffusion: {paired_line(result)}."]
     return lines + [""]
 
 
@@ -261,10 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"[1/4] recording {plan.episodes} scripted {plan.task} episodes -> {dataset_root}", flush=True)
         rec = record_metaworld_dataset(plan.task, dataset_root, n_episodes=plan.episodes,
-                                       image_size=plan.image_size, repo_id=repo_id).to_dict()
+                                       image_size=plan.image_size, repo_id=repo_id,
+                                       workers=plan.record_workers).to_dict()
     timings["record_s"] = time.perf_counter() - t0
     commands["record"] = (f"advla-demo's recorder: lerobot_policy_advla.demo.metaworld_data.record_metaworld_dataset("
-                          f"{plan.task!r}, {str(dataset_root)!r}, n_episodes={plan.episodes}, image_size={plan.image_size})")
+                          f"{plan.task!r}, {str(dataset_root)!r}, n_episodes={plan.episodes}, image_size={plan.image_size}, "
+                          f"workers={plan.record_workers})")
 
     t0 = time.perf_counter()
     print(f"[2/4] training ADVLA (tiny backbone) for {plan.steps} steps with lerobot-train", flush=True)
@@ -289,8 +327,10 @@ def main(argv: list[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     print(f"[4/4] verifier analysis on held-out episodes {plan.analysis_episodes}", flush=True)
-    stats = analyze_verifier(checkpoint, dataset_root, repo_id, plan.analysis_episodes, num_drafts=plan.num_drafts)
-    heldout = heldout_chunk_error(checkpoint, dataset_root, repo_id, plan.analysis_episodes)
+    stats = analyze_verifier(checkpoint, dataset_root, repo_id, plan.analysis_episodes, num_drafts=plan.num_drafts,
+                             max_frames=plan.analysis_frames)
+    heldout = heldout_chunk_error(checkpoint, dataset_root, repo_id, plan.analysis_episodes,
+                                  max_frames=plan.analysis_frames)
     timings["analysis_s"] = time.perf_counter() - t0
 
     result = {
@@ -298,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         "recording": rec,
         "losses": parse_losses(train_log, log_freq(plan)),
         "eval": evals,
+        "paired_success": paired_success(evals),
         "verifier": stats.to_dict(),
         "heldout": heldout,
         "timings_s": timings,
@@ -310,6 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nReport: {paths['markdown']}  (plot {paths['plot']}, data {paths['json']})")
     for mode, ev in evals.items():
         print(f"  {mode:9s} success {ev['pc_success']:.0f}% over {ev['n_episodes']} episode(s)")
+    print(f"  {paired_line(result)}")
     print(f"  total {result['total_s'] / 60:.1f} min\n")
     print("\n".join(line for line in result["summary_lines"][2:] if line))
     return 0

@@ -203,13 +203,16 @@ def record_metaworld_dataset(
     repo_id: str | None = None,
     progress: bool = True,
     use_videos: bool = True,
+    workers: int = 1,
 ) -> RecordSummary:
     """Record `n_episodes` successful scripted-expert episodes of `task` into a new LeRobotDataset at `root`.
 
     `root` must not exist; if anything fails (or is interrupted) the half-written dataset is removed. `max_steps`
     (at most 500, the env's limit) bounds the expert's steps to success; seeds that do not succeed are skipped.
     `fps` is only the dataset's timestamp rate (80 = MetaworldEnv's render_fps). `use_videos`: cameras as MP4
-    video (default, LeRobot's) or PNG images (exact pixels). See the module docstring.
+    video (default, LeRobot's) or PNG images (exact pixels). `workers` > 1 screens and renders the seeds in that
+    many processes (one llvmpipe thread each; the dataset is frame for frame the one `workers=1` writes). See the
+    module docstring.
     `meta/advla_recording.json` holds the summary itself (`record_metaworld_multitask` for several tasks).
     """
     start = time.perf_counter()
@@ -217,42 +220,64 @@ def record_metaworld_dataset(
         [task], root, n_episodes=n_episodes, seed_start=seed_start, image_size=image_size, fps=fps,
         frames_after_success=frames_after_success, max_steps=max_steps, repo_id=repo_id or f"local/metaworld_{task}",
         progress=progress, use_videos=use_videos, summary_json=lambda summaries: summaries[0].to_dict(),
-        wall_start=start,
+        wall_start=start, workers=workers,
     )
     return summary
 
 def _record_seeds(env: MetaworldEnv, dataset: LeRobotDataset, summary: RecordSummary, *, n_episodes: int,
-                  seed_start: int, max_steps: int, frames_after_success: int, limit: int, bar) -> None:
-    """Screen seeds from `seed_start` on and record the expert's successful ones until `n_episodes` are kept."""
+                  seed_start: int, max_steps: int, frames_after_success: int, limit: int, bar,
+                  workers: int = 1) -> None:
+    """Screen seeds from `seed_start` on and record the expert's successful ones until `n_episodes` are kept.
+    `workers` > 1 screens and renders seeds in that many processes (in seed order, so the dataset is the one a
+    single process writes); the frames are written here."""
     task = summary.task
-    with warnings.catch_warnings():
+    max_attempts = _MAX_SEEDS_PER_EPISODE * n_episodes + 10
+    with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         # every expert warns "Constant(s) may be too high. Environments clip response to [-1, 1]"
         warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
-        seed = seed_start
-        while summary.episodes < n_episodes:
-            if summary.attempts >= _MAX_SEEDS_PER_EPISODE * n_episodes + 10:
-                raise RuntimeError(
-                    f"{task}: the expert succeeded on only {summary.successes} of {summary.attempts} seeds "
-                    f"within max_steps={max_steps}; wanted {n_episodes} episodes"
-                )
+        if workers > 1:
+            import multiprocessing
+
+            pool = stack.enter_context(multiprocessing.get_context("spawn").Pool(workers, _worker_init, (task,)))
+            jobs = ((seed, max_steps, frames_after_success, summary.image_size, task)
+                    for seed in range(seed_start, seed_start + max_attempts))
+            results = pool.imap(_worker_episode, jobs)  # in seed order; the pool is terminated on exit
+        else:
+            def sequential():
+                for seed in range(seed_start, seed_start + max_attempts):
+                    t0 = time.perf_counter()
+                    n_success = _steps_to_success(env, seed, max_steps)
+                    screen_s = time.perf_counter() - t0
+                    if n_success is None:
+                        yield seed, None, [], 0.0, screen_s
+                        continue
+                    frames, render_s = _render_episode(env, seed, n_success, frames_after_success, limit,
+                                                       summary.image_size, task)
+                    yield seed, n_success, frames, render_s, screen_s
+
+            results = sequential()
+        for seed, n_success, frames, render_s, screen_s in results:
             summary.attempts += 1
-            t0 = time.perf_counter()
-            n_success = _steps_to_success(env, seed, max_steps)
-            summary.screen_s += time.perf_counter() - t0
+            summary.screen_s += screen_s
             if n_success is None:
                 summary.failed_seeds.append(seed)
-                seed += 1
                 continue
             summary.successes += 1
-            length = _record_episode(env, dataset, seed, n_success, frames_after_success, limit, summary)
+            summary.render_s += render_s
+            summary.write_s += _write_episode(dataset, frames, summary.task_description)
             summary.seeds.append(seed)
             summary.steps_to_success.append(n_success)
-            summary.episode_lengths.append(length)
+            summary.episode_lengths.append(len(frames))
             summary.episodes += 1
-            summary.frames += length
+            summary.frames += len(frames)
             bar.update(1)
             bar.set_postfix(seed=seed, frames=summary.frames, render_s_per_frame=summary.render_s / summary.frames)
-            seed += 1
+            if summary.episodes == n_episodes:
+                return
+    raise RuntimeError(
+        f"{task}: the expert succeeded on only {summary.successes} of {summary.attempts} seeds "
+        f"within max_steps={max_steps}; wanted {n_episodes} episodes"
+    )
 
 
 def record_metaworld_multitask(
@@ -268,6 +293,7 @@ def record_metaworld_multitask(
     repo_id: str | None = None,
     progress: bool = True,
     use_videos: bool = True,
+    workers: int = 1,
 ) -> list[RecordSummary]:
     """`n_episodes` expert episodes of each of `tasks`, one task after the other, into one new LeRobotDataset.
 
@@ -281,7 +307,7 @@ def record_metaworld_multitask(
     return _record_tasks(
         list(tasks), root, n_episodes=n_episodes, seed_start=seed_start, image_size=image_size, fps=fps,
         frames_after_success=frames_after_success, max_steps=max_steps,
-        repo_id=repo_id or "local/metaworld_multitask", progress=progress, use_videos=use_videos,
+        repo_id=repo_id or "local/metaworld_multitask", progress=progress, use_videos=use_videos, workers=workers,
         summary_json=lambda summaries: {"tasks": [x.to_dict() for x in summaries]},
     )
 
@@ -289,7 +315,7 @@ def record_metaworld_multitask(
 def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: int, image_size: int, fps: int,
                   frames_after_success: int, max_steps: int, repo_id: str, progress: bool, use_videos: bool,
                   summary_json, wall_start: float | None = None,
-                  make_env=None) -> list[RecordSummary]:
+                  make_env=None, workers: int = 1) -> list[RecordSummary]:
     """Both recorders: one dataset, the tasks one after the other; `summary_json(summaries)` is written to
     SUMMARY_FILE. On any failure the half-written dataset is removed. A single task's `wall_s` counts from
     `wall_start` to the end (dataset creation and finalize included); with several, each task's own loop.
@@ -306,6 +332,9 @@ def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: 
         raise ValueError(f"image_size must be >= 1, got {image_size}")
     if frames_after_success < 0:
         raise ValueError(f"frames_after_success must be >= 0, got {frames_after_success}")
+    if workers < 1 or (workers > 1 and make_env is not None):
+        raise ValueError(f"workers must be >= 1, and 1 with a custom make_env (the workers build LeRobot's "
+                         f"MetaworldEnv); got workers={workers}, make_env={make_env!r}")
     envs = []
     dataset: LeRobotDataset | None = None
     summaries: list[RecordSummary] = []
@@ -330,7 +359,8 @@ def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: 
                                     root=str(root), fps=fps, image_size=image_size, episodes=0, frames=0,
                                     successes=0, attempts=0, use_videos=use_videos)
             _record_seeds(env, dataset, summary, n_episodes=n_episodes, seed_start=seed_start, max_steps=max_steps,
-                          frames_after_success=frames_after_success, limit=env._env.max_path_length, bar=bar)
+                          frames_after_success=frames_after_success, limit=env._env.max_path_length, bar=bar,
+                          workers=workers)
             summary.wall_s = time.perf_counter() - start
             summaries.append(summary)
         t0 = time.perf_counter()
@@ -354,42 +384,62 @@ def _record_tasks(tasks: list[str], root: Path, *, n_episodes: int, seed_start: 
             env.close()
     return summaries
 
-def _record_episode(
-    env: MetaworldEnv,
-    dataset: LeRobotDataset,
-    seed: int,
-    n_success: int,
-    frames_after_success: int,
-    limit: int,
-    summary: RecordSummary,
-) -> int:
-    """Replay the screened seed with rendering and write its frames; returns the episode length."""
+def _render_episode(env: MetaworldEnv, seed: int, n_success: int, frames_after_success: int, limit: int,
+                    image_size: int, task: str) -> tuple[list[dict], float]:
+    """Replay the screened seed with rendering: its frames (image uint8 (s, s, 3), state, action) and the render
+    seconds (rendering + preprocessing + resize)."""
     length = min(n_success + frames_after_success, limit)
     raw_obs = _reset(env, seed)
+    frames, render_s = [], 0.0
     for step in range(length):
         t0 = time.perf_counter()
         pixels = env._format_raw_obs(raw_obs)["pixels"]  # lerobot's render call + corner2 flip, (480, 480, 3)
-        image = to_uint8_hwc(policy_image(pixels, summary.image_size))
-        t1 = time.perf_counter()
+        image = to_uint8_hwc(policy_image(pixels, image_size))
+        render_s += time.perf_counter() - t0
         action = _expert_action(env, raw_obs)
-        frame = {
-            IMAGE_KEY: image,
-            STATE_KEY: raw_obs[:4].astype(np.float32),
-            ACTION_KEY: action,
-            "task": summary.task_description,
-        }
-        dataset.add_frame(frame)
-        t2 = time.perf_counter()
-        summary.render_s += t1 - t0
-        summary.write_s += t2 - t1
+        frames.append({IMAGE_KEY: image, STATE_KEY: raw_obs[:4].astype(np.float32), ACTION_KEY: action})
         raw_obs, _, _, _, info = env._env.step(action)
         if step + 1 == n_success and not info["success"]:
             # Physics is deterministic given the seed, so this means the screening and the replay diverged.
-            raise RuntimeError(f"{summary.task} seed {seed}: replay did not succeed at step {n_success}")
+            raise RuntimeError(f"{task} seed {seed}: replay did not succeed at step {n_success}")
+    return frames, render_s
+
+
+def _write_episode(dataset: LeRobotDataset, frames: list[dict], task_description: str) -> float:
+    """add_frame every frame (labelled with the task) and save the episode; returns the seconds it took."""
     t0 = time.perf_counter()
+    for frame in frames:
+        dataset.add_frame({**frame, "task": task_description})
     dataset.save_episode()
-    summary.write_s += time.perf_counter() - t0
-    return length
+    return time.perf_counter() - t0
+
+
+# ---- recording in worker processes (workers > 1) ---------------------------------------------------------------
+
+_WORKER_ENV: dict[str, Any] = {}
+
+
+def _worker_init(task: str) -> None:
+    """A recording worker: one llvmpipe thread (the workers are the parallelism; it does not change the pixels),
+    then its own env (the GL context is created after the variable is set)."""
+    os.environ["LP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", message="Constant", category=UserWarning)
+    _WORKER_ENV["env"] = _make_recording_env(task)
+
+
+def _worker_episode(job: tuple) -> tuple[int, int | None, list[dict], float, float]:
+    """One seed in a worker: (seed, steps to success or None, frames, render_s, screen_s)."""
+    seed, max_steps, frames_after_success, image_size, task = job
+    env = _WORKER_ENV["env"]
+    t0 = time.perf_counter()
+    n_success = _steps_to_success(env, seed, max_steps)
+    screen_s = time.perf_counter() - t0
+    if n_success is None:
+        return seed, None, [], 0.0, screen_s
+    frames, render_s = _render_episode(env, seed, n_success, frames_after_success, env._env.max_path_length,
+                                       image_size, task)
+    return seed, n_success, frames, render_s, screen_s
 
 
 # ---- checking against lerobot-eval ---------------------------------------------------------------------------

@@ -79,6 +79,8 @@ def _markdown(result: dict, plot_name: str) -> str:
         "|---|---|---|---|",
         *[f"| {m} | {e['pc_success']:.0f}% | {e['n_episodes']} | {e['eval_s']:.0f} |" for m, e in ev.items()],
         "",
+        *([f"Paired by eval seed: both succeed {p['both']}, only adv {p['only_adv']}, only diffusion "
+           f"{p['only_diffusion']}, neither {p['neither']}.", ""] if (p := result.get("paired_success")) else []),
         f"Episodes end at success or after {plan.get('eval_episode_length', 500)} steps "
         "(`--eval.max_episode_steps`; MetaWorld's own limit is 500, so a policy that succeeds later than the cap "
         "counts as a failure here). Seeds start at the eval seed, disjoint from the recorded ones.",
@@ -94,6 +96,9 @@ def _markdown(result: dict, plot_name: str) -> str:
         f"| MSE chosen / random / oracle (best of M) | {s['mse_chosen']:.4f} / {s['mse_random']:.4f} / "
         f"{s['mse_oracle']:.4f} | |",
         f"| chosen - random (< 0: verification helps) | {_ci_row(s['chosen_minus_random'], '+.4f')} |",
+        *([f"| **adv - diffusion** (chosen - one draft's expected error; 95% CI over "
+           f"{s['adv_minus_diffusion']['episodes']} held-out episodes, whole episodes resampled) | "
+           f"{_ci_row(s['adv_minus_diffusion'], '+.4f')} |"] if "adv_minus_diffusion" in s else []),
         f"| oracle gap: chosen - oracle | {_ci_row(s['chosen_minus_oracle'], '+.4f')} |",
         f"| chosen beats random | {100 * s['chosen_beats_random_rate']:.0f}% of frames | |",
         f"| rank correlation perplexity vs error (Spearman, mean over frames) | "

@@ -15,7 +15,10 @@ reported. What is reported, per frame and then over frames:
   pass) and one Euler step from noise (`inference_mode=diffusion`, `num_steps=1`: the expert's estimate of
   E[a | obs]), each minus chosen (< 0: the cheap rule is the better chunk). On scripted, deterministic
   demonstrations both usually win (docs/verification.md); verification can only pay where they do not.
-Frames of one episode are correlated, so with few held-out episodes the intervals are optimistic.
+- `adv` against `diffusion`: chosen minus one draft's expected error, with the interval over held-out episodes
+  (resampling whole episodes), the one that holds when frames of an episode are correlated.
+The other intervals resample frames: frames of one episode are correlated, so with few held-out episodes they are
+optimistic.
 """
 
 from __future__ import annotations
@@ -37,11 +40,15 @@ class VerifierStats:
     chosen: list[int]  # (frames,) the draft the policy executed (argmin perplexity)
     mean_error: list[float] | None = None  # (frames,) MSE of the mean of the M drafts
     one_step_error: list[float] | None = None  # (frames,) MSE of a one-Euler-step draft
+    episodes: list[int] | None = None  # (frames,) the episode of each frame (None in old report.json files)
 
     def summary(self) -> dict[str, float | list[float]]:
-        s = selection_summary(torch.tensor(self.perplexity), torch.tensor(self.error), torch.tensor(self.chosen))
-        return s | cheap_rules_summary(torch.tensor(self.error), torch.tensor(self.chosen), self.mean_error,
-                                       self.one_step_error)
+        error, chosen = torch.tensor(self.error), torch.tensor(self.chosen)
+        s = selection_summary(torch.tensor(self.perplexity), error, chosen)
+        s |= cheap_rules_summary(error, chosen, self.mean_error, self.one_step_error)
+        if self.episodes is not None:
+            s |= adv_vs_diffusion_summary(error, chosen, torch.tensor(self.episodes))
+        return s
 
     def to_dict(self) -> dict:
         return {**asdict(self), "summary": self.summary()}
@@ -62,6 +69,29 @@ def bootstrap_mean_ci(x: torch.Tensor, *, samples: int = BOOTSTRAP_SAMPLES, seed
     g = torch.Generator().manual_seed(seed)
     means = x.double()[torch.randint(0, x.numel(), (samples, x.numel()), generator=g)].mean(1)
     return [float(means.quantile(0.025)), float(means.quantile(0.975))]
+
+
+def episode_bootstrap_ci(x: torch.Tensor, episodes: torch.Tensor, *, samples: int = BOOTSTRAP_SAMPLES,
+                         seed: int = 0) -> list[float]:
+    """95% percentile bootstrap interval of the mean of x (N,) over frames, resampling whole episodes (the
+    frames of one episode are correlated; resampling frames would make the interval too narrow).
+    episodes (N,) the episode of each frame."""
+    ids = episodes.unique()
+    sums = torch.stack([x.double()[episodes == e].sum() for e in ids])  # (E,)
+    counts = torch.stack([(episodes == e).sum().double() for e in ids])
+    g = torch.Generator().manual_seed(seed)
+    pick = torch.randint(0, ids.numel(), (samples, ids.numel()), generator=g)
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    return [float(means.quantile(0.025)), float(means.quantile(0.975))]
+
+
+def adv_vs_diffusion_summary(error: torch.Tensor, chosen: torch.Tensor, episodes: torch.Tensor) -> dict:
+    """`adv` against `diffusion` on the same held-out frames: the chosen draft's error minus one draft's expected
+    error (the mean over the frame's M drafts: `diffusion` runs one draft from the same distribution), paired per
+    frame, with the 95% interval over episodes. error (N, M); chosen (N,); episodes (N,)."""
+    diff = error[torch.arange(error.shape[0]), chosen] - error.mean(1)
+    return {"adv_minus_diffusion": {"mean": float(diff.double().mean()), "ci95": episode_bootstrap_ci(diff, episodes),
+                                    "episodes": int(episodes.unique().numel())}}
 
 
 def _mean_ci(x: torch.Tensor) -> dict[str, float | list[float]]:
@@ -106,7 +136,16 @@ def heldout_batches(checkpoint: Path, dataset_root: Path, repo_id: str, episodes
                     batch_size: int):
     """(policy, preprocessed batches) for frames of `episodes` with their action chunks, through the checkpoint's
     own processors on the CPU. `max_frames` frames evenly spaced over all frames of `episodes` (every episode
-    contributes, not only the first ones); each batch holds `action` and `action_is_pad` (normalized)."""
+    contributes, not only the first ones); each batch holds `action` and `action_is_pad` (normalized).
+    `heldout_frames` also gives each frame's episode."""
+    policy, batches, _ = heldout_frames(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
+                                        batch_size=batch_size)
+    return policy, batches
+
+
+def heldout_frames(checkpoint: Path, dataset_root: Path, repo_id: str, episodes: list[int], *, max_frames: int,
+                   batch_size: int):
+    """`heldout_batches` and the episode index of every frame, in batch order: (policy, batches, episodes)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
@@ -121,13 +160,14 @@ def heldout_batches(checkpoint: Path, dataset_root: Path, repo_id: str, episodes
     ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
                         delta_timestamps={"action": [i / fps for i in range(cfg.chunk_size)]})
     indices = torch.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().long().unique().tolist()
-    batches = []
+    batches, frame_episodes = [], []
     for start in range(0, len(indices), batch_size):
         items = [ds[i] for i in indices[start : start + batch_size]]
         batch = {k: torch.stack([it[k] for it in items]) for k in items[0] if isinstance(items[0][k], torch.Tensor)}
         batch["task"] = [it["task"] for it in items]
+        frame_episodes += [int(it["episode_index"]) for it in items]
         batches.append(pre(batch))
-    return policy, batches
+    return policy, batches, frame_episodes
 
 
 @torch.no_grad()
@@ -143,8 +183,8 @@ def analyze_verifier(
     seed: int = 0,
 ) -> VerifierStats:
     """Draft and verify on frames of `episodes` (held out from training) with the checkpoint's processors."""
-    policy, batches = heldout_batches(checkpoint, dataset_root, repo_id, episodes, max_frames=max_frames,
-                                      batch_size=batch_size)
+    policy, batches, frame_episodes = heldout_frames(checkpoint, dataset_root, repo_id, episodes,
+                                                     max_frames=max_frames, batch_size=batch_size)
     gen = torch.Generator().manual_seed(seed)
     one_gen = torch.Generator().manual_seed(seed + 1)  # its own stream: the M drafts do not depend on it
     model = policy.model
@@ -166,4 +206,4 @@ def analyze_verifier(
         mean_err += mse(out.drafts.mean(1, keepdim=True))[:, 0].tolist()
         one_err += mse(one)[:, 0].tolist()
     return VerifierStats(frames=len(chosen), num_drafts=num_drafts, perplexity=ppl_rows, error=err_rows, chosen=chosen,
-                         mean_error=mean_err, one_step_error=one_err)
+                         mean_error=mean_err, one_step_error=one_err, episodes=frame_episodes)
