@@ -75,7 +75,9 @@ import lerobot_policy_advla  # noqa: E402, F401  (registers --policy.type=advla 
 
 logger = logging.getLogger("heldout_accuracy")
 INPUTS = ("state", "cameras", "instruction")
-ADVLA_MODES = ("diffusion", "adv", "draft_mean")
+ADVLA_MODES = ("diffusion", "adv", "draft_mean", "adv_grammar_mean")
+# adv_grammar_mean: the same M drafts (same noise) picked by verify_score=grammar_mean, the cheap score, paired
+# per frame with `adv` (the checkpoint's own score) to decide which score new checkpoints default to
 SENS_MODES = {"advla": ("adv", "diffusion"), "smolvla": ("sample",)}
 SMOLVLA = "smolvla"
 EVAL_VERSION = 1  # bump when the evaluation changes: finished arms' JSON are then re-evaluated (not retrained)
@@ -472,6 +474,19 @@ class Predictor:
     def _raw(self, chunk: torch.Tensor) -> np.ndarray:
         return self.post(chunk).float().cpu().numpy()
 
+    def _grammar_pick(self, inputs, noise: torch.Tensor, state, out) -> np.ndarray:
+        """The chunk `verify_score=grammar_mean` picks from the same drafts (the same noise gives the same drafts;
+        only the score differs); the checkpoint's own pick when it already scores so."""
+        cfg = self.policy.config
+        if cfg.verify_score == "grammar_mean":
+            return self._raw(out.actions)
+        score = cfg.verify_score
+        try:
+            cfg.verify_score = "grammar_mean"
+            return self._raw(self.policy.model.sample_actions(*inputs, mode="adv", noise=noise, state=state).actions)
+        finally:
+            cfg.verify_score = score
+
     @torch.no_grad()
     def __call__(self, raw: dict, noise: torch.Tensor) -> dict[str, np.ndarray]:
         batch = self.pre(dict(raw))
@@ -482,7 +497,7 @@ class Predictor:
         model, inputs = self.policy.model, self.policy.prepare_inputs(batch)
         state = self.policy.prepare_state(batch)  # the expert's state token (state_context; None without)
         out = model.sample_actions(*inputs, mode="adv", noise=noise, state=state)
-        res = {"adv": self._raw(out.actions)}
+        res = {"adv": self._raw(out.actions), "adv_grammar_mean": self._grammar_pick(inputs, noise, state, out)}
         if out.drafts is not None and out.drafts.shape[1] == self.M:
             res["diffusion"] = self._raw(out.drafts[:, 0])
             res["draft_mean"] = self._raw(out.drafts.mean(1))
@@ -582,7 +597,8 @@ def run_arm(arm: dict, frames: dict, spec, facts: dict, chunk: int, args) -> dic
     res = {"arm": arm["id"], "dataset": spec.name, "policy": arm["policy"], "name": arm["name"], "seed": arm["seed"],
            "overrides": arm["overrides"], "key": arm["key"], "checkpoint": str(ckpt), "train": train,
            "eval_s": time.perf_counter() - t0, "frames": frames["index"].tolist(),
-           "selection": getattr(predict, "selection", None), **res}
+           "selection": getattr(predict, "selection", None),
+           "verify_score": getattr(predict.policy.config, "verify_score", None), **res}
     common.write_json(result_path, res)
     res["reused"] = False
     return res
@@ -645,9 +661,20 @@ def summarize_dataset(name: str, spec, facts: dict, frames: dict, arms: dict[str
                 entry[what] = _rms_fraction([a["sensitivity"][m][what] for a in group_arms], gtd[what])
             entry["spread"] = _rms_fraction([a["sensitivity"][m]["spread"] for a in group_arms], gtd["state"])
             sens[label] = entry
+    score_choice = {}  # the cheap score against the checkpoint's own, on the same drafts, per ADVLA arm group
+    for group, group_arms in arms.items():
+        if group != SMOLVLA and all("adv_grammar_mean" in a["mse"] for a in group_arms):
+            own = _seed_mean(group_arms, "adv")
+            d = paired(_seed_mean(group_arms, "adv_grammar_mean"), own, episodes)
+            picks_differ = float(np.mean([np.mean(np.asarray(a["mse"]["adv_grammar_mean"]) != np.asarray(a["mse"]["adv"]))
+                                          for a in group_arms]))
+            score_choice[group] = {"grammar_mean_minus_own": d["minus_smolvla"], "ci95_episodes": d["ci95_episodes"],
+                                   "mse_own": float(own.mean()), "mse_grammar_mean": d["mse"],
+                                   "frames_with_another_pick": picks_differ,
+                                   "own_score": group_arms[0].get("verify_score", "mean")}
     out = {"facts": facts, "frames": int(len(gt)), "heldout_episodes_evaluated": sorted(set(episodes.tolist())),
            "chunk_size": chunk, "smolvla_mse": float(base.mean()), "rows": rows, "per_seed": per_seed,
-           "sensitivity": sens,
+           "sensitivity": sens, "score_choice": score_choice,
            "gt_move": {k: (None if v is None else float(np.sqrt(np.mean(v)))) for k, v in gtd.items()},
            "train_mean_action": mean_action.tolist(), "episode_of_frame": episodes.tolist()}
     if spec.first_motion_target is not None and spec.counterfactual is not None:
@@ -714,6 +741,16 @@ def render_markdown(result: dict) -> str:
                                             [[k, *(f"{v[str(sd)]['minus_smolvla']:+.4g} {_ci(v[str(sd)]['ci95_episodes'])}"
                                                    if str(sd) in v else "" for sd in s["seeds"])]
                                              for k, v in d["per_seed"].items() if not k.startswith("smolvla")]), ""]
+        if d.get("score_choice"):
+            lines += ["Verify score, paired per frame on the same drafts (the same noise): `grammar_mean` (the "
+                      "softmax over the codec grammar's tokens, the cheap score) minus the checkpoint's own score's "
+                      "pick, 95% interval over held-out episodes (< 0: the cheap score picks better chunks).", "",
+                      common.markdown_table(
+                          ["arm", "own score", "MSE own", "MSE grammar_mean", "grammar_mean - own", "95% CI (episodes)",
+                           "frames picked differently"],
+                          [[k, v["own_score"], f"{v['mse_own']:.4g}", f"{v['mse_grammar_mean']:.4g}",
+                            f"{v['grammar_mean_minus_own']:+.4g}", _ci(v["ci95_episodes"]),
+                            f"{v['frames_with_another_pick']:.0%}"] for k, v in d["score_choice"].items()]), ""]
         g = d["gt_move"]
         lines += ["Input sensitivity: the predicted chunk's RMS move when one input is swapped for another held-out "
                   "frame's (same noise), as a fraction of the ground truth's RMS move under the same swap "

@@ -420,7 +420,8 @@ def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
         assert f"--seed=1000" in a["train"]["command"] and "--steps=4" in a["train"]["command"]
         assert a["frames"] == arms["smolvla"]["frames"] and len(a["frames"]) == 8
     selection = arms["advla"]["selection"]
-    expected_rows = {"advla diffusion", f"advla adv ({selection})", "advla draft_mean", "smolvla sample",
+    expected_rows = {"advla diffusion", f"advla adv ({selection})", "advla draft_mean", "advla adv_grammar_mean",
+                     "smolvla sample",
                      "smolvla sample (another noise)", "no motion: zero displacement",
                      "best constant (train mean action)"}
     assert set(d["rows"]) == expected_rows
@@ -435,6 +436,12 @@ def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
         assert lo <= row["minus_smolvla"] <= hi
         assert d["per_seed"][label]["1000"]["minus_smolvla"] == pytest.approx(diff.mean())
     assert d["rows"]["smolvla sample"]["minus_smolvla"] == 0
+    sc = d["score_choice"]["advla"]  # the cheap score's pick paired with the checkpoint's own, same drafts
+    own, cheap = np.asarray(arms["advla"]["mse"]["adv"]), np.asarray(arms["advla"]["mse"]["adv_grammar_mean"])
+    assert sc["own_score"] == arms["advla"]["verify_score"] == "mean"
+    assert sc["grammar_mean_minus_own"] == pytest.approx((cheap - own).mean())
+    assert sc["ci95_episodes"][0] <= sc["grammar_mean_minus_own"] <= sc["ci95_episodes"][1]
+    assert sc["frames_with_another_pick"] == pytest.approx(float(np.mean(cheap != own)))
     for name, row in d["rows"].items():
         assert row["mse"] >= 0 and len(row["per_frame"]) == 8, name
     sens = d["sensitivity"]
@@ -448,7 +455,7 @@ def test_heldout_accuracy_smoke(smolvlm_tokenizer_json, tmp_path, monkeypatch):
     assert set(res["cost"]) == {"two_targets/advla/seed1000", "two_targets/smolvla/seed1000"}
     assert all(c["s_per_step"] > 0 for c in res["cost"].values())
     md = (tmp_path / "res.md").read_text()
-    assert "| advla draft_mean |" in md and "Instruction following" in md
+    assert "| advla draft_mean |" in md and "Instruction following" in md and "Verify score, paired" in md
 
     def no_training(*a, **kw):
         raise AssertionError("a finished arm was retrained")
