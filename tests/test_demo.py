@@ -214,3 +214,26 @@ def test_paired_success_counts_by_eval_seed_and_the_console_line():
     assert "(no difference resolved)" in paired_line(result)
     result["verifier"]["summary"]["adv_minus_diffusion"]["episodes"] = 1  # --quick holds out one episode
     assert "no interval" in paired_line(result)
+
+
+def test_side_by_side_evals_report_progress_walls_and_a_failure(tmp_path):
+    """wait_logged: the episodes done come from lerobot-eval's own progress line in each log; each process's wall
+    is its own; a failing process raises with its log's tail (and the other is stopped), never a silent result."""
+    import sys
+
+    from lerobot_policy_advla.demo.cli import _episodes_done, start_logged, wait_logged
+
+    line = "Stepping through eval batches:  40%|####      | 2/5 [00:10<00:15, running_success_rate=100.0%]"
+    ok = [sys.executable, "-c", f"import sys; sys.stdout.write({line!r} + '\\r'); sys.stdout.flush()"]
+    procs = {"adv": start_logged(ok, tmp_path / "a.log"), "diffusion": start_logged(ok, tmp_path / "d.log")}
+    walls = wait_logged(procs, total=5, quiet=True)
+    assert set(walls) == {"adv", "diffusion"} and all(w > 0 for w in walls.values())
+    assert _episodes_done(tmp_path / "a.log") == 2
+    (tmp_path / "empty.log").write_bytes(b"no progress yet")
+    assert _episodes_done(tmp_path / "empty.log") == 0
+    bad = [sys.executable, "-c", "import sys; print('the eval broke'); sys.exit(3)"]
+    slow = [sys.executable, "-c", "import time; time.sleep(60)"]
+    procs = {"adv": start_logged(bad, tmp_path / "b.log"), "diffusion": start_logged(slow, tmp_path / "s.log")}
+    with pytest.raises(RuntimeError, match=r"(?s)lerobot-eval \(adv\) failed \(exit 3\).*the eval broke"):
+        wait_logged(procs, total=5, quiet=True)
+    assert procs["diffusion"].wait(timeout=10) is not None  # stopped, not left running

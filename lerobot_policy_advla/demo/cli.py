@@ -44,11 +44,11 @@ class DemoPlan:
     task: str = "button-press-topdown-v3"
     episodes: int = 24  # recorded expert episodes (the last `held_out` are not trained on)
     held_out: int = 6  # enough held-out episodes for the adv - diffusion interval over episodes
-    steps: int = 1000
+    steps: int = 800
     batch_size: int = 8
     num_workers: int = 0  # on 2 cores a loader process takes more of the update's CPU than it hides
     eval_episodes: int = 5
-    eval_episode_length: int = 200  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500; the
+    eval_episode_length: int = 150  # lerobot-eval's `--eval.max_episode_steps` (MetaWorld's own limit: 500; the
     # expert succeeds in 58-75 steps)
     chunk_size: int = 20
     n_action_steps: int = 10
@@ -57,7 +57,7 @@ class DemoPlan:
     image_size: int = 128
     seed: int = 1000
     record_workers: int = 2  # processes that render the recording (rendering is most of its cost)
-    analysis_frames: int = 256  # held-out frames of the verifier analysis, evenly spread over the held-out episodes
+    analysis_frames: int = 128  # held-out frames of the verifier analysis, evenly spread over the held-out episodes
 
     @property
     def train_episodes(self) -> list[int]:
@@ -95,6 +95,53 @@ def run_logged(cmd: list[str], log_path: Path, *, quiet: bool) -> str:
     if code != 0:
         raise RuntimeError(f"{Path(cmd[0]).name} failed (exit {code}); see {log_path}:\n{text[-3000:]}")
     return text
+
+
+MODES = ("adv", "diffusion")
+# The two evaluations and the analysis run side by side on a small CPU, so each gets one thread (torch's intra-op
+# pool and llvmpipe's renderer): two jobs that each take every core slow each other far more than they gain.
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "LP_NUM_THREADS": "1"}
+_EVAL_PROGRESS = re.compile(rb"Stepping through eval batches:\s+\d+%\|[^|]*\|\s*(\d+)/(\d+)")
+
+
+def start_logged(cmd: list[str], log_path: Path, *, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start a command with its output going to `log_path` (`wait_logged` waits for it)."""
+    print(f"\n$ {shlex.join(cmd)}", flush=True)
+    full_env = {**os.environ, "TOKENIZERS_PARALLELISM": "false", **(env or {})}
+    log = open(log_path, "wb")  # noqa: SIM115 (closed by wait_logged)
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=full_env)
+    proc.log_file, proc.log_path, proc.started = log, log_path, time.perf_counter()
+    return proc
+
+
+def _episodes_done(log_path: Path) -> int:
+    """The episodes lerobot-eval's own progress bar says are done (its last "Stepping through eval batches")."""
+    hits = _EVAL_PROGRESS.findall(log_path.read_bytes())
+    return int(hits[-1][0]) if hits else 0
+
+
+def wait_logged(procs: dict[str, subprocess.Popen], *, total: int, quiet: bool) -> dict[str, float]:
+    """Wait for lerobot-eval processes started by `start_logged`, with one progress bar over all their episodes
+    (read from their logs); raise with a log's tail if one fails. Returns each process's wall seconds."""
+    from tqdm.auto import tqdm
+
+    walls: dict[str, float] = {}
+    with tqdm(total=total * len(procs), desc="eval " + " + ".join(procs), unit="ep", disable=quiet) as bar:
+        while len(walls) < len(procs):
+            for mode, proc in procs.items():
+                if mode not in walls and proc.poll() is not None:
+                    walls[mode] = time.perf_counter() - proc.started
+                    proc.log_file.close()
+                    if proc.returncode != 0:
+                        for other in procs.values():
+                            other.kill()
+                        text = proc.log_path.read_bytes().decode(errors="replace")
+                        raise RuntimeError(f"lerobot-eval ({mode}) failed (exit {proc.returncode}); see "
+                                           f"{proc.log_path}:\n{text[-3000:]}")
+            bar.n = sum(total if m in walls else _episodes_done(p.log_path) for m, p in procs.items())
+            bar.refresh()
+            time.sleep(0.5)
+    return walls
 
 
 def train_command(plan: DemoPlan, dataset_root: Path, repo_id: str, out: Path, *, episodes: list[int] | None = None,
@@ -275,6 +322,8 @@ def what_this_run_shows(result: dict, quick: bool) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import torch
+
     from .heldout import heldout_chunk_error
     from .metaworld_data import record_metaworld_dataset
     from .report import write_report
@@ -290,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     repo_id = f"local/metaworld_{plan.task}"
     dataset_root = (reuse or out / "dataset").resolve()
 
-    t0 = time.perf_counter()
+    t_start = t0 = time.perf_counter()
     if reuse:
         rec = _reused_recording(dataset_root, plan)
         print(f"[1/4] reusing the recording at {dataset_root} ({rec['episodes']} episodes)", flush=True)
@@ -313,25 +362,29 @@ def main(argv: list[str] | None = None) -> int:
     timings["train_s"] = time.perf_counter() - t0
     checkpoint = train_out / "checkpoints" / "last" / "pretrained_model"
 
-    evals = {}
-    for mode in ("adv", "diffusion"):
-        t0 = time.perf_counter()
-        print(f"[3/4] lerobot-eval on {plan.task}, {plan.eval_episodes} episode(s) of at most "
-              f"{plan.eval_episode_length} steps, inference_mode={mode}", flush=True)
-        eval_out = (out / f"eval_{mode}").resolve()
-        cmd = eval_command(plan, checkpoint, mode, eval_out)
+    evals, eval_outs, procs = {}, {}, {}
+    print(f"[3/4] lerobot-eval on {plan.task}, {plan.eval_episodes} episode(s) of at most {plan.eval_episode_length} "
+          "steps, inference_mode=adv and =diffusion side by side (one thread each)", flush=True)
+    for mode in MODES:
+        eval_outs[mode] = (out / f"eval_{mode}").resolve()
+        cmd = eval_command(plan, checkpoint, mode, eval_outs[mode])
         commands[f"eval_{mode}"] = shlex.join(cmd)
-        run_logged(cmd, out / f"eval_{mode}.log", quiet=quiet)
-        evals[mode] = read_eval(eval_out)
-        timings[f"eval_{mode}_s"] = time.perf_counter() - t0
-
+        procs[mode] = start_logged(cmd, out / f"eval_{mode}.log", env=ONE_THREAD)
     t0 = time.perf_counter()
-    print(f"[4/4] verifier analysis on held-out episodes {plan.analysis_episodes}", flush=True)
-    stats = analyze_verifier(checkpoint, dataset_root, repo_id, plan.analysis_episodes, num_drafts=plan.num_drafts,
-                             max_frames=plan.analysis_frames)
-    heldout = heldout_chunk_error(checkpoint, dataset_root, repo_id, plan.analysis_episodes,
-                                  max_frames=plan.analysis_frames)
+    print(f"[4/4] verifier analysis on held-out episodes {plan.analysis_episodes}, beside the evaluations", flush=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        stats = analyze_verifier(checkpoint, dataset_root, repo_id, plan.analysis_episodes,
+                                 num_drafts=plan.num_drafts, max_frames=plan.analysis_frames)
+        heldout = heldout_chunk_error(checkpoint, dataset_root, repo_id, plan.analysis_episodes,
+                                      max_frames=plan.analysis_frames)
+    finally:
+        torch.set_num_threads(threads)
     timings["analysis_s"] = time.perf_counter() - t0
+    for mode, wall in wait_logged(procs, total=plan.eval_episodes, quiet=quiet).items():
+        timings[f"eval_{mode}_s"] = wall
+        evals[mode] = read_eval(eval_outs[mode])
 
     result = {
         "plan": asdict(plan),
@@ -342,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         "verifier": stats.to_dict(),
         "heldout": heldout,
         "timings_s": timings,
-        "total_s": sum(timings.values()),
+        "side_by_side": ["eval_adv_s", "eval_diffusion_s", "analysis_s"],  # overlapping stages (one thread each)
+        "total_s": time.perf_counter() - t_start,  # the wall clock (the side-by-side stages overlap)
         "commands": commands,
         "checkpoint": str(checkpoint),
     }

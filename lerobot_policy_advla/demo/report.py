@@ -125,8 +125,11 @@ def _markdown(result: dict, plot_name: str) -> str:
         "",
         "| stage | seconds |",
         "|---|---|",
-        *[f"| {k.removesuffix('_s')} | {v:.0f} |" for k, v in t.items()],
-        f"| **total** | **{result['total_s']:.0f}** |",
+        *[f"| {k.removesuffix('_s')}{' (side by side)' if k in result.get('side_by_side', ()) else ''} | {v:.0f} |"
+          for k, v in t.items()],
+        f"| **total** (wall clock) | **{result['total_s']:.0f}** |",
+        *(["", "The two `lerobot-eval` runs and the verifier analysis ran side by side, one thread each: the total "
+           "is the wall clock, not the sum of the rows."] if result.get("side_by_side") else []),
         "",
         "## Reproduce each step",
         "",
@@ -206,6 +209,12 @@ def readme_table(result: dict) -> str:
          f"oracle {s['mse_oracle']:.4f}); rank correlation perplexity vs error "
          f"{s['spearman_ppl_vs_error']['mean']:+.2f} [{s['spearman_ppl_vs_error']['ci95'][0]:+.2f}, "
          f"{s['spearman_ppl_vs_error']['ci95'][1]:+.2f}]"),
+        *([("adv vs diffusion", f"the same held-out frames; {d['episodes']} held-out episodes",
+            f"adv - diffusion chunk MSE **{d['mean']:+.4f}, 95% CI over episodes [{d['ci95'][0]:+.4f}, "
+            f"{d['ci95'][1]:+.4f}]**" + (f"; eval seeds: both succeed {p['both']}, only adv {p['only_adv']}, only "
+                                          f"diffusion {p['only_diffusion']}, neither {p['neither']}"
+                                          if (p := result.get("paired_success")) else ""))]
+          if (d := s.get("adv_minus_diffusion")) else []),
         *([("held-out chunk error", f"the same frames, `{h['inference_mode']}` mode",
             f"MSE {h['mse_policy']:.4f} vs {h['mse_best_constant']:.4f} for the best constant action "
             f"({h['mse_best_constant'] / h['mse_policy']:.0f}x lower)")] if (h := result.get("heldout")) else []),

@@ -156,8 +156,9 @@ def heldout_frames(checkpoint: Path, dataset_root: Path, repo_id: str, episodes:
     policy = ADVLAPolicy.from_pretrained(checkpoint).eval()
     pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint),
                                       preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes).fps
-    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes,
+    # pyav named: the reading backend the recorder wrote for (no torchcodec probe and its FFmpeg warnings)
+    fps = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes, video_backend="pyav").fps
+    ds = LeRobotDataset(repo_id, root=dataset_root, episodes=episodes, video_backend="pyav",
                         delta_timestamps={"action": [i / fps for i in range(cfg.chunk_size)]})
     indices = torch.linspace(0, len(ds) - 1, min(max_frames, len(ds))).round().long().unique().tolist()
     batches, frame_episodes = [], []
