@@ -848,6 +848,7 @@ def plan_arms(spec, facts: dict, frames: dict, image_size: int, chunk: int, args
 def run(args) -> dict:
     torch.set_num_threads(args.threads)
     info = common.machine_info("cpu")
+    clean_at_start = clean_tree()  # read before the arms run: files edited during a long run do not count
     all_specs = heldout_data.specs(episodes={k: int(v) for k, v in parse_kv(args.episodes).items()},
                                    held_out={k: int(v) for k, v in parse_kv(args.held_out).items()})
     unknown = [d for d in args.datasets if d not in all_specs]
@@ -887,7 +888,7 @@ def run(args) -> dict:
         "benchmark": "heldout_accuracy",
         "command": " ".join(["python", "benchmarks/heldout_accuracy.py", *args.argv]),
         "machine": common.finish_machine_info(info),
-        "commit": info["git_commit"], "clean_tree": clean_tree(),
+        "commit": info["git_commit"], "clean_tree": clean_at_start,
         "setup": {"steps": args.steps, "batch_size": args.batch_size, "seeds": args.seeds, "lr": args.lr,
                   "datasets": args.datasets, "num_drafts": args.num_drafts, "advla_backbone": args.advla_backbone,
                   "backbone": sizes or "ADVLAConfig defaults", "max_frames": args.max_frames,

@@ -8,8 +8,9 @@
    the policy's held-out chunk error against the best constant action (demo/heldout.py);
 5. write `report.md`, `report.json` and `report.png`, with the exact commands to reproduce every step.
 
-The default run solves the task (5/5 in both modes in docs/demo_report/report.md, whose Time section has the
-stage times; recording takes most of it). `advla-demo --quick` is the smoke run CI does: it shows the pipeline
+The default run (docs/demo_report/report.md, whose Time section has the stage times) succeeds in 4 of 5
+evaluation episodes in both modes and separates them on held-out data: adv - diffusion chunk error -0.0016,
+95% CI over 6 held-out episodes [-0.0025, -0.0008]. `advla-demo --quick` is the smoke run CI does: it shows the pipeline
 runs end to end and how far 150 training steps get on held-out chunks, but it is too short to solve the task
 (0% success is its expected result).
 """
@@ -34,8 +35,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # How long a user should expect to wait, for `--help`: the committed report's total (docs/demo_report/report.json,
 # `total_s`; tests/test_demo_summary.py checks the two agree).
 RUN_TIME_HELP = (
-    "Run time: the default run takes about 49 minutes on a shared 2-core CPU (measured 49.3 min at a load\n"
-    "average of ~9, the cameras recorded as video). `--quick` takes 5 min on an idle 2-core CPU, 13 under load.\n"
+    "Run time: the default run takes about 11 minutes on an idle 2-core CPU (measured 11.3 min: recording 4.2,\n"
+    "training 4.5, both evaluations side by side 2.6). `--quick` takes 5 min on an idle 2-core CPU, 13 under load.\n"
 )
 
 
@@ -307,9 +308,9 @@ def what_this_run_shows(result: dict, quick: bool) -> list[str]:
             "(recording, `lerobot-train`, `lerobot-eval` in both inference modes on the same weights, the "
             "verifier analysis). It cannot show task success: the policy is far too short-trained to solve the "
             f"task, so its success rates (here {rates}) are expected to be 0% and say nothing about adv vs "
-            f"diffusion. The default run (`advla-demo`, {DemoPlan().steps} steps, 21 min on an idle 2-core CPU, 49 on a "
-            "shared one) is the one that "
-            "measures success (5/5 in both modes in docs/demo_report/report.md).",
+            f"diffusion. The default run (`advla-demo`, {DemoPlan().steps} steps, 11 min on an idle 2-core CPU) is "
+            "the one that measures success (4/5 in both modes in docs/demo_report/report.md) and separates the "
+            "two modes on held-out data.",
             "",
             f"What {plan['steps']} steps do learn: {describe(result['heldout'])}.",
         ]
@@ -382,8 +383,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         torch.set_num_threads(threads)
     timings["analysis_s"] = time.perf_counter() - t0
-    for mode, wall in wait_logged(procs, total=plan.eval_episodes, quiet=quiet).items():
-        timings[f"eval_{mode}_s"] = wall
+    walls = wait_logged(procs, total=plan.eval_episodes, quiet=quiet)
+    for mode in MODES:  # adv first, whichever finished first
+        timings[f"eval_{mode}_s"] = walls[mode]
         evals[mode] = read_eval(eval_outs[mode])
 
     result = {
