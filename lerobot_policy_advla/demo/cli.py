@@ -276,7 +276,7 @@ def paired_success(evals: dict) -> dict | None:
 def paired_line(result: dict) -> str:
     """adv vs diffusion in one line: the held-out chunk error difference with its CI over episodes, beside the
     paired success counts (which cannot separate the modes when both succeed everywhere)."""
-    s = result["verifier"]["summary"]
+    s = result.get("verifier", {}).get("summary", {})  # absent in results of the old format
     parts = []
     if "adv_minus_diffusion" in s:
         d = s["adv_minus_diffusion"]
