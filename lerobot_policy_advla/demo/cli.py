@@ -78,11 +78,15 @@ def lerobot_bin(name: str) -> str:
     return str(path) if path.exists() else name
 
 
+def _child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of the demo's LeRobot subprocesses: ours, quiet tokenizers, plus `extra`."""
+    return {**os.environ, "TOKENIZERS_PARALLELISM": "false", **(extra or {})}
+
+
 def run_logged(cmd: list[str], log_path: Path, *, quiet: bool) -> str:
     """Run a command, stream its output to the console (unless quiet) and to `log_path`; return the output."""
     print(f"\n$ {shlex.join(cmd)}", flush=True)
-    env = {**os.environ, "TOKENIZERS_PARALLELISM": "false"}
-    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, bufsize=0) as proc, \
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=_child_env(), bufsize=0) as proc, \
             open(log_path, "wb") as log:
         chunks = []
         while data := proc.stdout.read(4096):
@@ -108,9 +112,8 @@ _EVAL_PROGRESS = re.compile(rb"Stepping through eval batches:\s+\d+%\|[^|]*\|\s*
 def start_logged(cmd: list[str], log_path: Path, *, env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start a command with its output going to `log_path` (`wait_logged` waits for it)."""
     print(f"\n$ {shlex.join(cmd)}", flush=True)
-    full_env = {**os.environ, "TOKENIZERS_PARALLELISM": "false", **(env or {})}
     log = open(log_path, "wb")  # noqa: SIM115 (closed by wait_logged)
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=full_env)
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=_child_env(env))
     proc.log_file, proc.log_path, proc.started = log, log_path, time.perf_counter()
     return proc
 
@@ -317,8 +320,8 @@ def what_this_run_shows(result: dict, quick: bool) -> list[str]:
     else:
         held = describe(result["heldout"])
         lines += [f"Success over {n} episode(s) per mode (<= {cap} steps): {rates}.", "", f"{held[0].upper()}{held[1:]}."]
-        if paired_line(result):
-            lines += ["", f"adv against diffusion: {paired_line(result)}."]
+        if paired := paired_line(result):
+            lines += ["", f"adv against diffusion: {paired}."]
     return lines + [""]
 
 
